@@ -75,7 +75,7 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
 
 def load_policy_controller(path: str | Path) -> PolicyController:
-    from fallrec.training.policy_io import load_policy  # the other helper's loader; import late: optional
+    from fallrec.training.rl.policy_io import load_policy  # the other helper's loader; import late: optional
 
     f = resolve_checkpoint(path)
     return PolicyController(load_policy(f), str(f))

@@ -14,8 +14,8 @@ import mujoco
 import numpy as np
 import torch
 
-from fallrec.training.robot import SHIPPED_POLICY
-from fallrec.training.rotations import quat_mul, quat_rotate, rotate_free_pose, slope_quat
+from fallrec.training.sim.robot import SHIPPED_POLICY
+from fallrec.training.sim.rotations import quat_mul, quat_rotate, rotate_free_pose, slope_quat
 
 from .controllers import CONTROLLERS, PolicyController, PoseTargetController, load_policy_controller
 from .metrics import RecoveryCounter, uprightness
@@ -33,8 +33,8 @@ class SimUnstable(RuntimeError):
 def make_live_env(seed: int = 0):
     """The training env (same observations, actions, PD and latency code) with everything random off: the
     viewer's panels set those live. No timeouts, no assist force, no random pushes, flat ground."""
-    from fallrec.training.config import CurriculumCfg, EnvCfg, RandomizationCfg, TerrainCfg
-    from fallrec.training.env import FallRecoveryEnv
+    from fallrec.training.sim.config import CurriculumCfg, EnvCfg, RandomizationCfg, TerrainCfg
+    from fallrec.training.sim.env import FallRecoveryEnv
 
     cfg = EnvCfg(
         episode_s=1e7,
@@ -333,8 +333,8 @@ class SimCore:
     def _load_untrained(self) -> None:
         """No checkpoint shipped yet: an untrained MoE policy keeps the "MoE policy" choice (and its gate
         bars) available; the robot starts on "Hold pose" because random weights only flail."""
-        from fallrec.training.policy import DeterministicPolicy, PolicyCfg
-        from fallrec.training.policy_io import InferencePolicy
+        from fallrec.training.rl.policy import DeterministicPolicy, PolicyCfg
+        from fallrec.training.rl.policy_io import InferencePolicy
 
         module = DeterministicPolicy(PolicyCfg(), self.env.num_actions)
         self.policy = PolicyController(InferencePolicy(module, {"source": "untrained"}), "untrained (random init)")

@@ -37,8 +37,8 @@ def _controller(spec: StressSpec, env):
         if spec.checkpoint:
             policy = load_policy_controller(spec.checkpoint).policy
         else:
-            from fallrec.training.policy import DeterministicPolicy, PolicyCfg
-            from fallrec.training.policy_io import InferencePolicy
+            from fallrec.training.rl.policy import DeterministicPolicy, PolicyCfg
+            from fallrec.training.rl.policy_io import InferencePolicy
 
             policy = InferencePolicy(DeterministicPolicy(PolicyCfg(), env.num_actions), {})
         return lambda obs, q: policy.act(obs["policy"]).actions
@@ -50,8 +50,8 @@ def run_trials(spec: StressSpec, report: Callable[[str, object], None]) -> dict:
     """Runs in the worker process. report("progress", (done, total)) as batches finish."""
     import torch
 
-    from fallrec.training.config import CurriculumCfg, EnvCfg, RandomizationCfg, TerrainCfg
-    from fallrec.training.env import FallRecoveryEnv
+    from fallrec.training.sim.config import CurriculumCfg, EnvCfg, RandomizationCfg, TerrainCfg
+    from fallrec.training.sim.env import FallRecoveryEnv
 
     torch.set_num_threads(1)
     rand = (

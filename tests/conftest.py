@@ -9,7 +9,7 @@ torch.set_num_threads(1)
 
 def small_env_cfg(**overrides):
     """EnvCfg with a small pose bank, so tests build it in a fraction of a second."""
-    from fallrec.training.config import EnvCfg
+    from fallrec.training.sim.config import EnvCfg
 
     cfg = EnvCfg()
     cfg.resets.bank_size_per_posture = 32

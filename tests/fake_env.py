@@ -11,8 +11,8 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from fallrec.training.config import EnvCfg
-from fallrec.training.robot import load_robot
+from fallrec.training.sim.config import EnvCfg
+from fallrec.training.sim.robot import load_robot
 
 HISTORY, PROPRIO, CRITIC = 15, 36, 63
 

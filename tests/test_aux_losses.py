@@ -8,10 +8,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from fallrec.training import aux_losses as aux
-from fallrec.training.policy import PolicyCfg
-from fallrec.training.ppo import MoEPPO
-from fallrec.training.presets import AlgoCfg
+from fallrec.training.rl import aux_losses as aux
+from fallrec.training.rl.policy import PolicyCfg
+from fallrec.training.rl.ppo import MoEPPO
+from fallrec.training.rl.presets import AlgoCfg
 
 
 def hard_assignment(batch: int, experts: int) -> torch.Tensor:

@@ -3,8 +3,8 @@ import pytest
 import torch
 from conftest import small_env_cfg
 
-from fallrec.training.env import PROPRIO_DIM, FallRecoveryEnv
-from fallrec.training.resets import POSTURES
+from fallrec.training.sim.env import PROPRIO_DIM, FallRecoveryEnv
+from fallrec.training.sim.resets import POSTURES
 
 
 def make_env(n=8, seed=0, randomize=True, **kw):

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fallrec.training import eval_report
-from fallrec.training.eval_rollout import batch_sizes, trial_postures
-from fallrec.training.evaluate import main
-from fallrec.training.metrics import COLUMNS
+from fallrec.training.eval import report as eval_report
+from fallrec.training.eval.evaluate import main
+from fallrec.training.eval.metrics import COLUMNS
+from fallrec.training.eval.rollout import batch_sizes, trial_postures
 
 ESTIMATE_KEYS = {"mean", "spread", "ci_low", "ci_high", "n"}
 
@@ -25,8 +25,8 @@ def run_cli(capsys, *args: str) -> tuple[int, str]:
 @pytest.fixture(scope="module")
 def tiny_policy(tmp_path_factory) -> Path:
     """An untrained MoE policy (small layers, 3 experts) saved in the real inference format."""
-    from fallrec.training.policy import DeterministicPolicy, PolicyCfg
-    from fallrec.training.policy_io import save_policy
+    from fallrec.training.rl.policy import DeterministicPolicy, PolicyCfg
+    from fallrec.training.rl.policy_io import save_policy
 
     path = tmp_path_factory.mktemp("ckpt") / "policy.pt"
     cfg = PolicyCfg(num_experts=3, expert_hidden=(16,), estimator_hidden=(16,), gate_hidden=(8,), encoder_channels=8)
@@ -226,8 +226,8 @@ def test_report_from_synthetic_results():
 def test_push_accounting_on_a_scripted_robot():
     """Stands from t = 0, is pushed after 1 s, falls, stands again before its 4 s window ends; the second
     push knocks it down for good."""
-    from fallrec.training.eval_rollout import PushState, _update_pushes
-    from fallrec.training.evaluate import EvalCfg
+    from fallrec.training.eval.evaluate import EvalCfg
+    from fallrec.training.eval.rollout import PushState, _update_pushes
 
     class Env:
         pushes: list = []

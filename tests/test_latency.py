@@ -1,6 +1,6 @@
 import numpy as np
 
-from fallrec.training.latency import ActionDelay, ObservationDelay
+from fallrec.training.sim.latency import ActionDelay, ObservationDelay
 
 
 def test_action_delay_applies_targets_after_the_right_number_of_substeps():

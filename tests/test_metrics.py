@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from fallrec.training import metrics as m
+from fallrec.training.eval import metrics as m
 
 CRIT = m.StandCriteria(stand_base_height=0.28, stand_uprightness=0.9, fall_base_height=0.16)
 DT = 0.02

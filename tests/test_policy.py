@@ -9,10 +9,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from fallrec.training.policy import DeterministicPolicy, PolicyCfg, PolicyHead
-from fallrec.training.policy_io import CheckpointError, export_onnx, load_policy, save_policy
-from fallrec.training.ppo import MoEPPO
-from fallrec.training.presets import AlgoCfg
+from fallrec.training.rl.policy import DeterministicPolicy, PolicyCfg, PolicyHead
+from fallrec.training.rl.policy_io import CheckpointError, export_onnx, load_policy, save_policy
+from fallrec.training.rl.ppo import MoEPPO
+from fallrec.training.rl.presets import AlgoCfg
 
 SMALL = PolicyCfg(num_experts=4, expert_hidden=(32, 16, 8), estimator_hidden=(16, 8), encoder_channels=8)
 VARIANTS = {
@@ -101,7 +101,7 @@ def test_batched_experts_match_loop_experts():
 
 def test_temporal_encoder_matches_conv1d():
     """The Linear/shift formulation is the paper's 1x1 conv + depthwise-separable conv + pool."""
-    from fallrec.training.policy import TemporalEncoder
+    from fallrec.training.rl.policy import TemporalEncoder
 
     enc = TemporalEncoder(36, 8, 8)
     x = torch.randn(4, 15, 36)

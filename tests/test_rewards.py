@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from fallrec.training.rewards import (
+from fallrec.training.sim.rewards import (
     AdaptiveSigma,
     RewardInputs,
     action_rate_penalty,
@@ -15,8 +15,8 @@ from fallrec.training.rewards import (
     stability_errors,
     stage_of,
 )
-from fallrec.training.robot import load_robot
-from fallrec.training.snapshot import Snapshot
+from fallrec.training.sim.robot import load_robot
+from fallrec.training.sim.snapshot import Snapshot
 
 
 def test_f_tol_hand_values():

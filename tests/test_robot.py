@@ -2,7 +2,7 @@ import shutil
 
 import pytest
 
-from fallrec.training.robot import ROBOTS_DIR, RobotDescriptionError, load_robot
+from fallrec.training.sim.robot import ROBOTS_DIR, RobotDescriptionError, load_robot
 
 
 def test_biped_matches_the_paper():

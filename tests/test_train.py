@@ -17,9 +17,9 @@ import pytest
 import torch
 from fake_env import FakeFallEnv, fake_env_factory
 
-from fallrec.training.policy_io import CheckpointError, load_policy, read_checkpoint
-from fallrec.training.presets import ABLATIONS, get_preset, preset_names, preset_to_dict
-from fallrec.training.train import Trainer, env_cfg_from_overrides
+from fallrec.training.rl.policy_io import CheckpointError, load_policy, read_checkpoint
+from fallrec.training.rl.presets import ABLATIONS, get_preset, preset_names, preset_to_dict
+from fallrec.training.rl.train import Trainer, env_cfg_from_overrides
 
 TESTS_DIR = Path(__file__).resolve().parent
 PYTHON = sys.executable
@@ -123,12 +123,13 @@ def test_env_overrides_reach_env_cfg():
 
 def test_cli_help_lists_presets_and_rejects_unknown():
     out = subprocess.run(
-        [PYTHON, "-m", "fallrec.training.train", "--help"], capture_output=True, text=True, check=True
+        [PYTHON, "-m", "fallrec.training.rl.train", "--help"], capture_output=True, text=True, check=True
     ).stdout
     for name in ("paper", "cpu", *ABLATIONS):
         assert name in out
     bad = subprocess.run(
-        [PYTHON, "-m", "fallrec.training.train", "--preset", "bogus", "--out", "/tmp/x"], capture_output=True, text=True
+        [PYTHON, "-m", "fallrec.training.rl.train", "--preset", "bogus", "--out", "/tmp/x"],
+        capture_output=True, text=True,
     )
     assert bad.returncode == 2 and "valid presets" in bad.stdout
 
@@ -215,7 +216,7 @@ KILL_SCRIPT = textwrap.dedent("""
     import sys, time, torch
     sys.path.insert(0, {tests!r})
     import test_train, fake_env
-    from fallrec.training.train import Trainer
+    from fallrec.training.rl.train import Trainer
 
     class SlowEnv(fake_env.FakeFallEnv):
         def step(self, actions):
@@ -260,7 +261,7 @@ DIST_SCRIPT = textwrap.dedent("""
     import sys, torch
     sys.path.insert(0, {tests!r})
     import test_train, fake_env
-    from fallrec.training.train import Distributed, Trainer
+    from fallrec.training.rl.train import Distributed, Trainer
 
     torch.set_num_threads(1)
     d = Distributed.from_env()
@@ -313,7 +314,7 @@ def test_real_env_assisted_rising_improves_return_and_success(tmp_path):
     """Easy setting of the real env: robots lying on their back or front, a constant assist force of 0.5 body
     weight at the head (the curriculum frozen), no randomization, pushes or slopes, 3 s episodes. The untrained
     policy stands up in few of these episodes (measured 9 %); a short run must raise return and success."""
-    from fallrec.training.env import FallRecoveryEnv
+    from fallrec.training.sim.env import FallRecoveryEnv
 
     def easy_env(cfg, num_envs, seed):
         cfg.resets.postures = ("supine", "prone")
@@ -347,11 +348,11 @@ def test_real_env_assisted_rising_improves_return_and_success(tmp_path):
 
 @pytest.mark.slow
 def test_torchrun_cli_on_the_real_env(tmp_path):
-    """`torchrun --nproc_per_node=2 -m fallrec.training.train` on the real env: gloo, one env pool per rank."""
+    """`torchrun --nproc_per_node=2 -m fallrec.training.rl.train` on the real env: gloo, one env pool per rank."""
     torchrun = Path(PYTHON).with_name("torchrun")
     out = tmp_path / "ddp"
     result = subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=29518", "-m",
-                             "fallrec.training.train", "--preset", "cpu", "--iterations", "2", "--num-envs", "16",
+                             "fallrec.training.rl.train", "--preset", "cpu", "--iterations", "2", "--num-envs", "16",
                              "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     digests = json.loads((out / "distributed.json").read_text())["rank_digests"]

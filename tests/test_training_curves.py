@@ -1,6 +1,6 @@
 from torch.utils.tensorboard import SummaryWriter
 
-from fallrec.training.training_curves import main, read_curves
+from fallrec.training.eval.training_curves import main, read_curves
 
 
 def test_curves_figure_from_a_run_directory(tmp_path):

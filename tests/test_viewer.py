@@ -139,8 +139,8 @@ def test_loop_survives_bad_input(core, tmp_path):
 
 
 def test_checkpoint_round_trip(core, tmp_path):
-    from fallrec.training.policy import DeterministicPolicy, PolicyCfg
-    from fallrec.training.policy_io import save_policy
+    from fallrec.training.rl.policy import DeterministicPolicy, PolicyCfg
+    from fallrec.training.rl.policy_io import save_policy
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()

@@ -48,8 +48,8 @@ def viewer(tmp_path_factory):
             pytest.fail(f"{CHROMIUM} is missing (apt-get install -y chromium)")
         pytest.skip("needs Debian's chromium (apt-get install -y chromium)")
     from fallrec.app.viewer import ViewerApp
-    from fallrec.training.policy import DeterministicPolicy, PolicyCfg
-    from fallrec.training.policy_io import save_policy
+    from fallrec.training.rl.policy import DeterministicPolicy, PolicyCfg
+    from fallrec.training.rl.policy_io import save_policy
 
     ckpt = tmp_path_factory.mktemp("ckpt") / "policy.pt"  # untrained, but a real checkpoint through the loader
     net = DeterministicPolicy(PolicyCfg(), 10)

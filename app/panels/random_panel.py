@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import viser
 
-from fallrec.training.config import RandomizationCfg
+from fallrec.training.sim.config import RandomizationCfg
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,9 @@ from dataclasses import dataclass, field
 
 Range = tuple[float, float]
 
+# Every initial posture an env reset knows (resets.py builds them; ResetCfg.postures picks the fallen ones).
+POSTURES = ("supine", "prone", "left", "right", "arbitrary", "stand")
+
 
 @dataclass
 class ActionCfg:
@@ -117,8 +120,6 @@ class EnvCfg:
             raise ValueError("episode_s, decimation, history and nthread must be positive")
         if self.action.mode not in ("default_offset", "current_offset"):
             raise ValueError(f"action.mode must be 'default_offset' or 'current_offset', got {self.action.mode!r}")
-        from .resets import POSTURES  # local: resets imports config
-
         for p in self.resets.postures:
             if p not in POSTURES:
                 raise ValueError(f"unknown posture {p!r}; known: {', '.join(POSTURES)}")

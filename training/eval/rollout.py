@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .eval_report import CheckpointResult, PushStats
-from .evaluate import BASELINES, EvalCfg, EvalError
+from .config import BASELINES, EvalCfg, EvalError
 from .metrics import StandCriteria, Trajectory, standing, trial_metrics
+from .report import CheckpointResult, PushStats
 
 
 @dataclass
@@ -52,7 +52,7 @@ def _label(source: str, metadata: dict) -> str:
 
 def load_controllers(sources: list[str]) -> list[Controller]:
     """Load every checkpoint up front, so a bad path fails before any simulation."""
-    from .policy_io import CheckpointError, load_policy
+    from fallrec.training.rl.policy_io import CheckpointError, load_policy
 
     out = []
     for src in sources:
@@ -77,7 +77,7 @@ BASELINE_DESCRIPTIONS = {"limp": "motors off, zero torque", "hold": "PD hold of 
 
 def table_group(c: Controller) -> tuple[str, str]:
     """Table III section and description: presets '<base>/<ablation>' are ablations, the rest baselines."""
-    from .presets import ABLATIONS
+    from fallrec.training.rl.presets import ABLATIONS
 
     if c.kind in BASELINE_DESCRIPTIONS:
         return "Baselines", BASELINE_DESCRIPTIONS[c.kind]
@@ -89,8 +89,8 @@ def table_group(c: Controller) -> tuple[str, str]:
 
 def check_compatible(c: Controller) -> None:
     """The eval env must be the one the policy was trained for: robot, joints, action mapping, control rate."""
-    from .config import EnvCfg
-    from .robot import RobotDescriptionError, load_robot
+    from fallrec.training.sim.config import EnvCfg
+    from fallrec.training.sim.robot import RobotDescriptionError, load_robot
 
     meta = c.metadata
     try:
@@ -122,7 +122,7 @@ def trial_postures(trials: int, num_postures: int) -> np.ndarray:
 
 def env_cfg_for(cfg: EvalCfg, metadata: dict):
     """EnvCfg of the evaluation: the checkpoint's robot and action mapping, the CLI's conditions."""
-    from .config import EnvCfg
+    from fallrec.training.sim.config import EnvCfg
 
     env_cfg = EnvCfg(nthread=cfg.threads)
     env_cfg.robot = metadata.get("robot", env_cfg.robot)
@@ -239,7 +239,7 @@ def run_batch(env, controller: Controller, cfg: EvalCfg, postures: tuple[str, ..
 
 def _gate_usage(traj: Trajectory, trial_posture: np.ndarray, num_postures: int, robot) -> tuple[np.ndarray, ...]:
     """Sum of gate weights and step counts per (posture, stage) over valid steps (Fig. 3)."""
-    from .rewards import stage_of
+    from fallrec.training.sim.rewards import stage_of
 
     stage = stage_of(traj.base_height, robot)                       # (n, T) in 1..3
     key = (trial_posture[:, None] * 3 + stage - 1)[traj.valid]      # (valid steps,)
@@ -259,7 +259,7 @@ def _jsonable(value) -> bool:
 
 
 def run_checkpoint(controller: Controller, cfg: EvalCfg, progress_factory=None) -> CheckpointResult:
-    from .env import FallRecoveryEnv
+    from fallrec.training.sim.env import FallRecoveryEnv
 
     sizes = batch_sizes(cfg.trials, cfg.batch_size)
     postures_all = trial_postures(cfg.trials, len(cfg.postures))

@@ -4,7 +4,7 @@
                  --figure eval.html
 
 Trials are spread evenly over the postures and run in batches on one vectorized FallRecoveryEnv
-(eval_rollout.py); metrics are defined in metrics.py and docs/evaluation.md.
+(rollout.py); metrics are defined in metrics.py and docs/evaluation.md.
 """
 
 from __future__ import annotations
@@ -14,46 +14,13 @@ import json
 import sys
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
-from .eval_report import build_report, figure_html, markdown
-from .robot import SHIPPED_POLICY
+from fallrec.training.sim.robot import SHIPPED_POLICY
 
-BASELINES = ("limp", "hold")  # no network: zero torque / PD hold at the default pose
-EVAL_POSTURES = ("supine", "prone", "left", "right", "arbitrary")
-Range = tuple[float, float]
-
-
-class EvalError(Exception):
-    """Bad input the user can fix; printed as one line, exit code 2."""
-
-
-@dataclass
-class EvalCfg:
-    """Everything that defines an evaluation run (recorded in the JSON as `config`)."""
-
-    trials: int = 4000
-    postures: tuple[str, ...] = EVAL_POSTURES
-    slope_deg: Range | None = None    # None: flat ground
-    push_mps: float | None = None     # None: no pushes
-    friction: Range | None = None     # None: the randomization config's range (or nominal without it)
-    payload_kg: Range | None = None   # added to the base mass; None: as friction
-    randomize: bool = True
-    episode_s: float | None = None    # None: 10 s, or 20 s with pushes so several pushes fit
-    seed: int = 0
-    batch_size: int = 1000
-    threads: int = 2                  # physics threads (mujoco.rollout)
-    policy_threads: int = 1           # torch threads for the policy forward
-    push_settle_s: float = 1.0        # standing this long before a push
-    push_window_s: float = 4.0        # a push is recovered if the robot stands again this long after it
-    bootstrap: int = 1000
-
-    @property
-    def episode_seconds(self) -> float:
-        if self.episode_s is not None:
-            return self.episode_s
-        return 20.0 if self.push_mps else 10.0
+from .config import EVAL_POSTURES, EvalCfg, EvalError, Range
+from .report import build_report, figure_html, markdown
 
 
 def parse_range(text: str, name: str, low: float | None = None, high: float | None = None) -> Range:
@@ -103,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cfg_from_args(args: argparse.Namespace) -> EvalCfg:
-    from .resets import POSTURES
+    from fallrec.training.sim.resets import POSTURES
 
     if args.trials <= 0:
         raise EvalError(f"--trials must be positive, got {args.trials}")
@@ -167,7 +134,7 @@ def run(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     cfg = cfg_from_args(args)
     check_outputs(args)
-    from .eval_rollout import load_controllers, run_checkpoint
+    from .rollout import load_controllers, run_checkpoint
 
     controllers = load_controllers(args.checkpoint)  # all loaded first: a bad file fails before any run
     import torch

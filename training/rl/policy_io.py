@@ -18,11 +18,53 @@ from typing import Any, NamedTuple
 
 import torch
 
-from fallrec.training.policy import DeterministicPolicy, MoEActorModel, PolicyCfg
+from fallrec.training.rl.policy import DeterministicPolicy, MoEActorModel, PolicyCfg
 
 POLICY_FORMAT = "fallrec-policy"
 TRAIN_FORMAT = "fallrec-train"
 FORMAT_VERSION = 1
+
+# Module paths before training/ was split into sim, rl and eval (issue 10). Checkpoints pickle objects by module
+# path: a training checkpoint holds deep copies of the env's curriculum objects (curriculum.*, rewards.AdaptiveSigma,
+# config.CurriculumCfg), so files written before the split name the old modules. read_checkpoint maps them.
+OLD_MODULES = {
+    **{f"fallrec.training.{m}": f"fallrec.training.sim.{m}" for m in (
+        "bench", "config", "curriculum", "env", "latency", "randomization", "resets", "rewards", "robot",
+        "rotations", "snapshot")},
+    **{f"fallrec.training.{m}": f"fallrec.training.rl.{m}" for m in (
+        "aux_losses", "bench_policy", "policy", "policy_io", "ppo", "presets", "train")},
+    "fallrec.training.evaluate": "fallrec.training.eval.evaluate",
+    "fallrec.training.eval_rollout": "fallrec.training.eval.rollout",
+    "fallrec.training.eval_report": "fallrec.training.eval.report",
+    "fallrec.training.metrics": "fallrec.training.eval.metrics",
+    "fallrec.training.training_curves": "fallrec.training.eval.training_curves",
+}
+
+
+class _RemappingUnpickler(pickle.Unpickler):
+    """Unpickler that finds classes pickled under a module path of OLD_MODULES at their new path."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        return super().find_class(OLD_MODULES.get(module, module), name)
+
+
+class remapping_pickle:  # lower case: it stands in for the `pickle` module
+    """The `pickle_module` for torch.load: pickle, with OLD_MODULES remapped (torch subclasses `Unpickler`, and
+    its legacy, non-zip format also calls `load`)."""
+
+    Unpickler = _RemappingUnpickler
+    Pickler = pickle.Pickler
+    UnpicklingError = pickle.UnpicklingError
+    dump = staticmethod(pickle.dump)
+
+    @staticmethod
+    def load(file, **kwargs) -> Any:
+        return _RemappingUnpickler(file, **kwargs).load()
+
+
+def torch_load(path: str | os.PathLike | Any, map_location: str | torch.device | None = "cpu") -> Any:
+    """torch.load of a trusted fallrec file (full pickle, not weights_only), old module paths remapped."""
+    return torch.load(path, map_location=map_location, weights_only=False, pickle_module=remapping_pickle)
 
 
 class CheckpointError(RuntimeError):
@@ -52,7 +94,7 @@ def read_checkpoint(path: str | os.PathLike, expected_format: str, map_location:
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     try:
-        data = torch.load(path, map_location=map_location, weights_only=False)
+        data = torch_load(path, map_location=map_location)
     except (pickle.UnpicklingError, zipfile.BadZipFile, EOFError, RuntimeError, ValueError) as err:
         raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({type(err).__name__}: {err})") from err
     if not isinstance(data, dict) or "format" not in data:

@@ -1,6 +1,6 @@
 """Training curves (success rate and mean reward against samples) of a run directory, as a plotly HTML figure.
 
-    python -m fallrec.training.training_curves runs/NAME --out curves.html
+    python -m fallrec.training.eval.training_curves runs/NAME --out curves.html
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 import tomllib
 
-ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
+ASSETS_DIR = Path(__file__).resolve().parents[2] / "assets"  # training/sim/robot.py -> repo root
 ROBOTS_DIR = ASSETS_DIR / "robots"
 # The policy this repository ships (trained with `fallrec-train --preset cpu`): default of the viewer and eval.
 SHIPPED_POLICY = ASSETS_DIR / "policy" / "policy.pt"

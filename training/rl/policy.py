@@ -38,7 +38,7 @@ class PolicyCfg:
     history_len: int = HISTORY_LEN
     proprio_dim: int = PROPRIO_DIM
     init_std: float = 1.0
-    batched_experts: bool = True  # one bmm per layer; measured faster than a loop (training/bench_policy.py)
+    batched_experts: bool = True  # one bmm per layer; measured faster than a loop (training/rl/bench_policy.py)
 
     def __post_init__(self) -> None:
         if self.kind not in ("moe", "mlp"):

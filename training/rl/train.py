@@ -2,7 +2,7 @@
 
     fallrec-train --preset cpu --iterations 1500 --num-envs 512 --seed 0 --out runs/cpu0
     fallrec-train --preset cpu --iterations 1500 --out runs/cpu0 --resume      # after a crash or kill -9
-    torchrun --nproc_per_node=2 -m fallrec.training.train --preset cpu --out runs/ddp   # gloo on CPU
+    torchrun --nproc_per_node=2 -m fallrec.training.rl.train --preset cpu --out runs/ddp   # gloo on CPU
 
 Run directory: config.json (resolved preset, env config, seed, world size), tb/ (TensorBoard), checkpoints/
 (model_<it>.pt every K iterations and latest.pt, all written tmp + os.replace), and on finish policy.pt (the small
@@ -36,7 +36,7 @@ import torch
 import torch.distributed as dist
 from rich.console import Console
 
-from fallrec.training.policy_io import (
+from fallrec.training.rl.policy_io import (
     FORMAT_VERSION,
     TRAIN_FORMAT,
     CheckpointError,
@@ -46,8 +46,8 @@ from fallrec.training.policy_io import (
     read_checkpoint,
     save_policy,
 )
-from fallrec.training.ppo import MoEPPO
-from fallrec.training.presets import Preset, describe_presets, get_preset, preset_from_dict, preset_to_dict
+from fallrec.training.rl.ppo import MoEPPO
+from fallrec.training.rl.presets import Preset, describe_presets, get_preset, preset_from_dict, preset_to_dict
 
 # Env objects whose state is the curriculum (posture distribution, assist force, velocity limits, sigma):
 # saved with each checkpoint so a resumed run does not restart its curricula.
@@ -86,7 +86,7 @@ class Distributed:
 
 def env_cfg_from_overrides(overrides: dict[str, Any]):
     """EnvCfg() with dotted-path overrides (e.g. "rewards.use_phi"); an unknown path is an error."""
-    from fallrec.training.config import EnvCfg
+    from fallrec.training.sim.config import EnvCfg
 
     cfg = EnvCfg()
     for path, value in overrides.items():
@@ -101,7 +101,7 @@ def env_cfg_from_overrides(overrides: dict[str, Any]):
 
 
 def default_env_factory(env_cfg, num_envs: int, seed: int):
-    from fallrec.training.env import FallRecoveryEnv
+    from fallrec.training.sim.env import FallRecoveryEnv
 
     return FallRecoveryEnv(env_cfg, num_envs=num_envs, seed=seed)
 
@@ -399,7 +399,7 @@ class Trainer:
         metadata = policy_metadata(self.env, self.preset)
         metadata["iteration"] = self.iteration
         save_policy(self.out / "policy.pt", self.alg.actor, metadata)
-        from fallrec.training.policy import DeterministicPolicy
+        from fallrec.training.rl.policy import DeterministicPolicy
 
         export_onnx(self.out / "policy.onnx", DeterministicPolicy.from_actor(self.alg.actor), metadata)
 

@@ -8,7 +8,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from fallrec.training.policy import PolicyCfg
+from fallrec.training.rl.policy import PolicyCfg
 
 
 @dataclass

@@ -17,11 +17,10 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from .config import ResetCfg
+from .config import POSTURES, ResetCfg
 from .robot import RobotDescription
 from .rotations import quat_from_axis_angle, quat_mul, random_quat, random_small_rotation
 
-POSTURES = ("supine", "prone", "left", "right", "arbitrary", "stand")
 FALLEN_POSTURES = POSTURES[:4]
 
 # Base orientation of each fallen posture before noise and heading: lying on the back (chest up), on the

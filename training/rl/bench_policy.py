@@ -1,6 +1,6 @@
 """Micro-benchmark of the MoE head: batched experts (one bmm per layer) vs a python loop, fp32 vs bf16 autocast.
 
-    python -m fallrec.training.bench_policy [--threads 2] [--reps 5] [--sizes cpu paper] [--update]
+    python -m fallrec.training.rl.bench_policy [--threads 2] [--reps 5] [--sizes cpu paper] [--update]
 
 Times forward+backward of the whole PolicyHead on a PPO-minibatch-sized batch, and the rollout forward (no grad)
 on a num_envs-sized batch. `--update` also times one full MoEPPO.update() (all epochs) on random rollout data.
@@ -20,8 +20,8 @@ import time
 import torch
 from tensordict import TensorDict
 
-from fallrec.training.policy import PolicyCfg, PolicyHead
-from fallrec.training.presets import get_preset
+from fallrec.training.rl.policy import PolicyCfg, PolicyHead
+from fallrec.training.rl.presets import get_preset
 
 NUM_ACTIONS = 10
 
@@ -67,7 +67,7 @@ def bench_head(cfg: PolicyCfg, batch: int, rollout_batch: int, reps: int) -> dic
 
 def make_update(preset_name: str, bf16: bool):
     """A closure running one rollout's policy calls plus one full MoEPPO.update() on random data."""
-    from fallrec.training.ppo import MoEPPO
+    from fallrec.training.rl.ppo import MoEPPO
 
     preset = get_preset(preset_name)
     preset.algo.bf16_autocast = bf16

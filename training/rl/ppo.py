@@ -18,9 +18,9 @@ from rsl_rl.models import MLPModel
 from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
 
-from fallrec.training import aux_losses
-from fallrec.training.policy import HeadOutput, MoEActorModel, PolicyCfg
-from fallrec.training.presets import AlgoCfg
+from fallrec.training.rl import aux_losses
+from fallrec.training.rl.policy import HeadOutput, MoEActorModel, PolicyCfg
+from fallrec.training.rl.presets import AlgoCfg
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["critic"]}
 HEIGHT_KEY = "height"  # obs group with the privileged base height (N, 1): the estimator's label
