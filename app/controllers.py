@@ -1,18 +1,20 @@
-"""What drives the joints in the viewer: the MoE policy, a limp robot, or a PD hold of one pose.
+"""What drives the joints in the viewer: the MoE policy, the predictive-sampling planner, a limp robot, or a
+PD hold of one pose.
 
-All three speak the env's action language (target = default_pose + scale * a), so switching between them
+All of them speak the env's action language (target = default_pose + scale * a), so switching between them
 never touches the simulation, and the policy sees exactly the observations it was trained on.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-CONTROLLERS = ("MoE policy", "Limp", "Hold pose")
+CONTROLLERS = ("MoE policy", "Planner", "Limp", "Hold pose")
 
 
 @dataclass
@@ -56,6 +58,38 @@ class PolicyController:
         h = out.height_estimate
         h = None if h is None else float(h.reshape(-1)[0])
         return ControlOutput(out.actions.detach().to(torch.float32), gates, h)
+
+
+class PlannerController:
+    """Predictive sampling on the live env's true state (privileged, fallrec.training.planner). It runs in the
+    sim thread like any controller: when it needs more than a control step of wall time, the simulation just
+    runs slower than real time (SimLoop), and `realtime_factor` says by how much."""
+
+    def __init__(self, env, threads: int = 2):
+        from fallrec.training.planner import PlannerCfg, PredictiveSampler
+
+        self.sampler = PredictiveSampler(env, PlannerCfg(nthread=threads))
+        self.step_dt = env.step_dt
+        self.ms_per_step = 0.0  # exponential average of the wall time of act()
+        self.source = "predictive sampling (privileged)"
+
+    def capture(self, q: np.ndarray) -> None:
+        self.sampler.reset()  # a teleport or a controller switch: plan afresh from the new state
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.step_dt / (1e-3 * self.ms_per_step) if self.ms_per_step > 0 else float("inf")
+
+    def act(self, obs, q: np.ndarray) -> ControlOutput:
+        t0 = time.perf_counter()
+        a = self.sampler.act()
+        ms = 1e3 * (time.perf_counter() - t0)
+        # Replans come every few steps: average over ~25 steps so the shown figure does not flicker.
+        self.ms_per_step = ms if self.ms_per_step == 0 else 0.96 * self.ms_per_step + 0.04 * ms
+        return ControlOutput(torch.as_tensor(a, dtype=torch.float32), None, None)
+
+    def close(self) -> None:
+        self.sampler.close()
 
 
 def resolve_checkpoint(path: str | Path) -> Path:

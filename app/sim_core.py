@@ -17,7 +17,13 @@ import torch
 from fallrec.training.sim.robot import SHIPPED_POLICY
 from fallrec.training.sim.rotations import quat_mul, quat_rotate, rotate_free_pose, slope_quat
 
-from .controllers import CONTROLLERS, PolicyController, PoseTargetController, load_policy_controller
+from .controllers import (
+    CONTROLLERS,
+    PlannerController,
+    PolicyController,
+    PoseTargetController,
+    load_policy_controller,
+)
 from .metrics import RecoveryCounter, uprightness
 
 DEFAULT_CHECKPOINT = SHIPPED_POLICY
@@ -33,7 +39,7 @@ class SimUnstable(RuntimeError):
 def make_live_env(seed: int = 0):
     """The training env (same observations, actions, PD and latency code) with everything random off: the
     viewer's panels set those live. No timeouts, no assist force, no random pushes, flat ground."""
-    from fallrec.training.sim.config import CurriculumCfg, EnvCfg, RandomizationCfg, TerrainCfg
+    from fallrec.training.sim.config import CurriculumCfg, EnvCfg, RandomizationCfg, TerminationCfg, TerrainCfg
     from fallrec.training.sim.env import FallRecoveryEnv
 
     cfg = EnvCfg(
@@ -42,6 +48,7 @@ def make_live_env(seed: int = 0):
         curriculum=CurriculumCfg(assist_force=False),
         randomization=RandomizationCfg(enabled=False),
         terrain=TerrainCfg(slope_fraction=0.0),
+        termination=TerminationCfg(fall_after_stand=False),
     )
     return FallRecoveryEnv(cfg, num_envs=1, seed=seed)
 
@@ -87,6 +94,7 @@ class SimCore:
             "Hold pose": PoseTargetController(self.robot.default_pose, scale, follow=False),
         }
         self.policy: PolicyController | None = None
+        self.planner: PlannerController | None = None  # built the first time it is chosen (thread pool)
         self.controller_name = "Hold pose"
         self.counter = RecoveryCounter(self.robot)
         self.t = 0.0
@@ -125,6 +133,8 @@ class SimCore:
     def controller(self):
         if self.controller_name == "MoE policy" and self.policy is not None:
             return self.policy
+        if self.controller_name == "Planner" and self.planner is not None:
+            return self.planner
         return self.pose_ctrl.get(self.controller_name, self.pose_ctrl["Hold pose"])
 
     def _teleported(self) -> None:
@@ -132,6 +142,8 @@ class SimCore:
         self.counter.forget()
         for c in self.pose_ctrl.values():
             c.capture(self.kin.qpos[7:])
+        if self.planner is not None:
+            self.planner.capture(self.kin.qpos[7:])
 
     # -- stepping ----------------------------------------------------------------------------------------
     def step(self) -> None:
@@ -171,8 +183,14 @@ class SimCore:
             recoveries=self.counter.recoveries,
             controller=self.controller_name,
             floor_wxyz=self.floor_pose()[1],
-            stats=dict(stats or {}),
+            stats={**(stats or {}), **self._controller_stats()},
         )
+
+    def _controller_stats(self) -> dict:
+        """The planner's own compute: how fast the simulation could run with it (shown in the Sim panel)."""
+        if self.controller is self.planner and self.planner is not None:
+            return {"planner_ms": self.planner.ms_per_step, "planner_rtf": self.planner.realtime_factor}
+        return {}
 
     # -- posing ------------------------------------------------------------------------------------------
     def set_preset(self, name: str) -> None:
@@ -314,8 +332,15 @@ class SimCore:
             raise ValueError(f"unknown controller {name!r}")
         if name == "MoE policy" and self.policy is None:
             raise RuntimeError("no policy loaded: pick a checkpoint first")
+        if name == "Planner" and self.planner is None:
+            self.planner = PlannerController(self.env)
         self.controller_name = name
         self.controller.capture(self.kin.qpos[7:])
+
+    def close(self) -> None:
+        if self.planner is not None:
+            self.planner.close()
+        self.env.close()
 
     def load_checkpoint(self, path: str | Path) -> str:
         """Swap in a policy; on any error the previous controller stays (the caller reports it)."""

@@ -1,5 +1,6 @@
 """The one simulation thread: owns SimCore (MuJoCo state + policy), drains GUI commands, paces physics to
-wall time x speed, and hands a Frame to the listeners (scene, insight panel) at ~30 Hz.
+wall time x speed, and hands a Frame to the listeners (scene, insight panel) at ~30 Hz. A controller slower
+than real time (the planner) slows the simulation down; frames keep coming after every frame interval.
 
 GUI callbacks run on viser's thread pool; they only `submit` commands here. Anything a command or a step
 raises becomes a notification (and a reset when the state is broken); the thread itself never dies.
@@ -118,13 +119,18 @@ class SimLoop:
             return 0
         dt = self.core.env.step_dt
         self._budget = min(self._budget + wall_dt * self.speed, MAX_LAG_S * self.speed + dt)
-        n = 0
+        n, t0 = 0, time.perf_counter()
         while self._budget >= dt and not self.paused:
             self._budget -= dt
             if not self._guarded(self._timed_step):
                 self._budget = 0.0
                 break
             n += 1
+            if time.perf_counter() - t0 >= self.render_dt:
+                # Steps cost more wall time than they simulate (e.g. the planner): drop the owed time rather
+                # than run a backlog between two frames, so the robot moves in slow motion, not in jumps.
+                self._budget = min(self._budget, dt)
+                break
         return n
 
     def render(self) -> None:

@@ -42,6 +42,13 @@ def _controller(spec: StressSpec, env):
 
             policy = InferencePolicy(DeterministicPolicy(PolicyCfg(), env.num_actions), {})
         return lambda obs, q: policy.act(obs["policy"]).actions
+    if spec.controller == "Planner":  # privileged predictive sampling on the batch env's true states
+        import torch
+
+        from fallrec.training.planner import PredictiveSampler
+
+        planner = PredictiveSampler(env)
+        return lambda obs, q: torch.from_numpy(planner.act()).float()
     ctrl = PoseTargetController(env.robot.default_pose, env.cfg.action.scale, follow=spec.controller == "Limp")
     return lambda obs, q: ctrl.act(obs, q).actions
 

@@ -125,4 +125,4 @@ class ViewerApp:
         self.sim.stop()
         self.stress_panel.close()
         self.server.stop()
-        self.core.env.close()
+        self.core.close()

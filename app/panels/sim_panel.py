@@ -100,5 +100,15 @@ class SimPanel:
         self.status.content = (
             f"<div class='fr-status'>{state} · speed {sim.speed:g}× · <b>RTF {rtf:.2f}×</b>{lag}<br/>"
             f"t = {frame.t:6.2f} s · step {st.get('step_ms', 0):.2f} ms · frame {st.get('render_ms', 0):.2f} ms"
-            f"</div>"
+            f"{self._planner_line(st)}</div>"
         )
+
+    @staticmethod
+    def _planner_line(st: dict) -> str:
+        """The planner's compute alone: above 1x it keeps up; below, the simulation slows down to its pace."""
+        if "planner_ms" not in st:
+            return ""
+        rtf = st["planner_rtf"]
+        cls = "fr-ok" if rtf >= 1.0 else "fr-warn"
+        return (f"<br/>planner {st['planner_ms']:.1f} ms per step · "
+                f"<span class='{cls}' data-planner-rtf='{rtf:.3f}'>compute RTF {rtf:.2f}×</span>")

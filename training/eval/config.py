@@ -7,7 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-BASELINES = ("limp", "hold")  # no network: zero torque / PD hold at the default pose
+# No network: zero torque / PD hold at the default pose / predictive-sampling MPC on the true state.
+BASELINES = ("limp", "hold", "planner")
 EVAL_POSTURES = ("supine", "prone", "left", "right", "arbitrary")
 Range = tuple[float, float]
 

@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fallrec-eval", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", nargs="+", default=[str(SHIPPED_POLICY)], metavar="PATH",
-                   help="policy.pt files, or 'limp' (zero torque) / 'hold' (PD hold of the default pose); "
+                   help="policy.pt files, or 'limp' (zero torque) / 'hold' (PD hold of the default pose) / "
+                        "'planner' (predictive-sampling MPC on the true state, docs/planner.md); "
                         "default: the shipped policy")
     p.add_argument("--trials", type=int, default=4000, help="trials per checkpoint, spread over postures")
     p.add_argument("--postures", default=",".join(EVAL_POSTURES), help="comma-separated initial postures")

@@ -54,6 +54,7 @@ class CheckpointResult:
     unstable_resets: int = 0        # robots the env reset for exploding physics (failed trials)
     group: str = "Baselines"        # Table III section: "Baselines" or "Ablations"
     description: str = ""
+    compute: dict | None = None     # controller wall time per control step (rollout.ComputeMeter.summary)
 
 
 def _population(per_trial: dict[str, np.ndarray], keep: np.ndarray, rng: np.random.Generator,
@@ -83,6 +84,7 @@ def summarize(result: CheckpointResult, rng: np.random.Generator, n_resamples: i
                         for i, p in enumerate(result.postures)},
         "expert_usage": None,
         "pushes": None,
+        "compute": result.compute,
     }
     if result.gate_sum is not None:
         mean = result.gate_sum / np.maximum(result.gate_steps, 1)[..., None]
@@ -163,6 +165,11 @@ def _table3_rows(cks: list[dict], keys: list[str]) -> list[list[str]]:
     return rows
 
 
+def _rtf(compute: dict) -> str:
+    rtf = compute.get("realtime_factor_per_robot")
+    return "-" if rtf is None else f"{rtf:.2f}x"
+
+
 def markdown(report: dict) -> str:
     cks, cfg = report["checkpoints"], report["config"]
     keys, postures = list(COLUMNS), cfg["postures"]
@@ -189,6 +196,15 @@ def markdown(report: dict) -> str:
                 for c in pushed]
         out += [f"## Pushes of {cfg['push_mps']} m/s", "",
                 _table(rows, ["Method", "pushes", "recovered", "knocked down", "recovered fraction"]), ""]
+    metered = [c for c in cks if c.get("compute")]
+    if metered:
+        rows = [[c["name"], f"{c['compute']['robots_per_step']:g}", f"{c['compute']['control_ms_per_step']:.2f}",
+                 f"{c['compute']['control_ms_per_robot_step']:.3f}", _rtf(c["compute"])] for c in metered]
+        out += ["## Controller compute", "",
+                "Wall time of the controller alone per 20 ms control step (policy forward, or the planner's "
+                "sampling), batched over the robots of a batch; real-time factor = control step / time per robot.",
+                "", _table(rows, ["Method", "robots per step", "ms per step", "ms per robot-step",
+                                  "real-time factor per robot"]), ""]
     t = report["timing"]
     out += ["## Timing", "", f"{t['total_s']:.1f} s wall, {t.get('cpu_s', 0.0):.1f} s CPU in all, "
             f"{t['threads']} physics threads; "

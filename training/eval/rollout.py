@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,20 +23,58 @@ from .report import CheckpointResult, PushStats
 
 @dataclass
 class Controller:
-    """A loaded policy, or a no-network baseline ('limp': zero torque, 'hold': PD at the default pose)."""
+    """A loaded policy, or a no-network baseline ('limp': zero torque, 'hold': PD at the default pose,
+    'planner': predictive sampling on the true simulator state, bound to the eval env by `bind`)."""
 
     name: str
     source: str
-    kind: str                      # "policy", "limp" or "hold"
+    kind: str                      # "policy", "limp", "hold" or "planner"
     policy: object | None = None   # InferencePolicy
     metadata: dict = field(default_factory=dict)
+    planner: object | None = None  # PredictiveSampler, once bound to an env
 
-    def act(self, policy_obs: torch.Tensor, num_actions: int) -> tuple[torch.Tensor, np.ndarray | None]:
+    def bind(self, env, seed: int) -> None:
+        """Attach per-env state: the planner samples on this env's robots (its models, states, latency)."""
+        if self.kind == "planner":
+            from fallrec.training.planner import PlannerCfg, PredictiveSampler
+
+            self.planner = PredictiveSampler(env, PlannerCfg(seed=seed))
+
+    def new_trials(self) -> None:
+        if self.planner is not None:
+            self.planner.reset()
+
+    def act(self, obs, env, n: int) -> tuple[torch.Tensor, np.ndarray | None]:
+        """Actions of all env robots (the first n are trials; spares of a short last batch get zeros)."""
+        if self.planner is not None:
+            a = np.zeros((env.num_envs, env.num_actions))
+            a[:n] = self.planner.act(np.arange(n))
+            return torch.from_numpy(a), None
         if self.policy is None:  # a zero action targets the default pose (limp also has its motors off)
-            return torch.zeros(policy_obs.shape[0], num_actions), None
-        out = self.policy.act(policy_obs)
+            return torch.zeros(env.num_envs, env.num_actions), None
+        out = self.policy.act(obs["policy"])
         gates = None if out.gate_weights is None else out.gate_weights.numpy().astype(np.float32)
         return out.actions, gates
+
+
+@dataclass
+class ComputeMeter:
+    """Wall time of the controller alone (not the physics of the trial), per control step."""
+
+    wall_s: float = 0.0
+    steps: int = 0
+    robot_steps: int = 0
+
+    def summary(self, step_dt: float, controller: Controller) -> dict:
+        per_robot_s = self.wall_s / max(self.robot_steps, 1)
+        out = {"control_ms_per_step": 1e3 * self.wall_s / max(self.steps, 1),
+               "robots_per_step": self.robot_steps / max(self.steps, 1),
+               "control_ms_per_robot_step": 1e3 * per_robot_s,
+               "realtime_factor_per_robot": step_dt / per_robot_s if per_robot_s > 0 else None}
+        if controller.planner is not None:
+            out["planner"] = controller.planner.stats.as_dict()
+            out["planner_cfg"] = asdict(controller.planner.cfg)
+        return out
 
 
 def _label(source: str, metadata: dict) -> str:
@@ -72,7 +110,8 @@ def load_controllers(sources: list[str]) -> list[Controller]:
     return out
 
 
-BASELINE_DESCRIPTIONS = {"limp": "motors off, zero torque", "hold": "PD hold of the default pose"}
+BASELINE_DESCRIPTIONS = {"limp": "motors off, zero torque", "hold": "PD hold of the default pose",
+                         "planner": "predictive-sampling MPC (privileged)"}
 
 
 def table_group(c: Controller) -> tuple[str, str]:
@@ -131,6 +170,7 @@ def env_cfg_for(cfg: EvalCfg, metadata: dict):
     env_cfg.action.clip = metadata.get("action_clip", env_cfg.action.clip)
     env_cfg.episode_s = cfg.episode_seconds + 1.0  # the env must not time out inside a trial
     env_cfg.curriculum.assist_force = False
+    env_cfg.termination.fall_after_stand = False   # a fall is judged by the metrics, the trial goes on
     env_cfg.randomization.enabled = cfg.randomize
     env_cfg.randomization.push_mps = None          # pushes are ours (--push-mps), not the training ones
     env_cfg.terrain.slope_fraction = 1.0 if cfg.slope_deg else 0.0
@@ -193,7 +233,8 @@ def _set_trial_conditions(env, ids: np.ndarray, postures: list[str], trial_postu
 
 
 def run_batch(env, controller: Controller, cfg: EvalCfg, postures: tuple[str, ...], trial_posture: np.ndarray,
-              rng: np.random.Generator, progress=None) -> tuple[Trajectory, np.ndarray, PushState | None]:
+              rng: np.random.Generator, progress=None, meter: ComputeMeter | None = None
+              ) -> tuple[Trajectory, np.ndarray, PushState | None]:
     """Run one batch of len(trial_posture) trials; returns their trajectory, success-window ends and pushes."""
     n, dt = len(trial_posture), env.step_dt
     steps = round(cfg.episode_seconds / dt)
@@ -211,8 +252,14 @@ def run_batch(env, controller: Controller, cfg: EvalCfg, postures: tuple[str, ..
     crit = StandCriteria.from_robot(env.robot)
     pushes = PushState(n, steps) if cfg.push_mps else None
     obs = env.get_observations()
+    controller.new_trials()
+    meter = meter if meter is not None else ComputeMeter()
     for t in range(steps):
-        actions, g = controller.act(obs["policy"], env.num_actions)
+        t0 = time.perf_counter()
+        actions, g = controller.act(obs, env, n)
+        meter.wall_s += time.perf_counter() - t0
+        meter.steps += 1
+        meter.robot_steps += n
         obs, _, dones, _ = env.step(actions)
         s = env.snapshot
         # An unstable robot is reset by the env (its snapshot is then a placeholder): it left its trial.
@@ -265,6 +312,8 @@ def run_checkpoint(controller: Controller, cfg: EvalCfg, progress_factory=None) 
     postures_all = trial_postures(cfg.trials, len(cfg.postures))
     start, cpu_start = time.perf_counter(), time.process_time()
     env = FallRecoveryEnv(env_cfg_for(cfg, controller.metadata), num_envs=sizes[0], seed=cfg.seed)
+    controller.bind(env, cfg.seed)
+    meter = ComputeMeter()
     crit = StandCriteria.from_robot(env.robot)
     per_trial: dict[str, list[np.ndarray]] = {}
     gate_sum, gate_steps = None, np.zeros((len(cfg.postures), 3), np.int64)
@@ -277,7 +326,7 @@ def run_checkpoint(controller: Controller, cfg: EvalCfg, progress_factory=None) 
             env.rng = np.random.default_rng([cfg.seed, b])  # same trials for every checkpoint
             rng = np.random.default_rng([cfg.seed, b, 1])
             tp = postures_all[offset:offset + n]
-            traj, window_end, pushes = run_batch(env, controller, cfg, cfg.postures, tp, rng, advance)
+            traj, window_end, pushes = run_batch(env, controller, cfg, cfg.postures, tp, rng, advance, meter)
             for k, v in trial_metrics(traj, crit, env.robot.torque_limit, env.robot.joint_range,
                                       window_end).items():
                 per_trial.setdefault(k, []).append(v)
@@ -289,7 +338,10 @@ def run_checkpoint(controller: Controller, cfg: EvalCfg, progress_factory=None) 
                 push_parts.append(pushes)
             unstable += int((~traj.valid[:, -1]).sum())  # trials the env ended (exploding physics)
             offset += n
+        compute = meter.summary(env.step_dt, controller)
     finally:
+        if controller.planner is not None:
+            controller.planner.close()
         env.close()
     push_stats = None
     if cfg.push_mps:
@@ -305,4 +357,4 @@ def run_checkpoint(controller: Controller, cfg: EvalCfg, progress_factory=None) 
         per_trial={k: np.concatenate(v) for k, v in per_trial.items()},
         gate_sum=gate_sum, gate_steps=gate_steps, pushes=push_stats, elapsed_s=time.perf_counter() - start,
         cpu_s=time.process_time() - cpu_start,
-        unstable_resets=unstable, group=group, description=description)
+        unstable_resets=unstable, group=group, description=description, compute=compute)
