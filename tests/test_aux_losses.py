@@ -123,12 +123,13 @@ def test_l2c2_partners_are_next_step_of_same_env_and_skip_episode_ends():
     dones[1, 2] = True  # env 2's episode ends at step 1: (s_1, s_2) of env 2 is no transition
     alg = _ppo_with_indexed_storage(n, steps, dones)
     seen = 0
-    for batch, partner in alg._mini_batches():
-        t, env = batch.observations["policy"][:, 0], batch.observations["policy"][:, 1]
-        t_next, env_next = partner.next_observations["policy"][:, 0], partner.next_observations["policy"][:, 1]
+    obs = alg.storage.observations.flatten(0, 1)["policy"]
+    for _, inputs in alg._mini_batches():
+        t, env = obs[inputs.rows, 0], obs[inputs.rows, 1]
+        t_next, env_next = obs[inputs.next_rows, 0], obs[inputs.next_rows, 1]
         for k in range(len(t)):
             expect_valid = t[k] < steps - 1 and not dones[int(t[k]), int(env[k])]
-            assert bool(partner.valid[k]) == bool(expect_valid)
+            assert bool(inputs.next_valid[k]) == bool(expect_valid)
             if expect_valid:
                 assert t_next[k] == t[k] + 1 and env_next[k] == env[k]
             seen += 1

@@ -189,3 +189,134 @@ def test_history_is_ordered_oldest_first():
     prev_action = obs["policy"].view(3, 15, PROPRIO_DIM)[:, :, 20:30]  # the 'previous action' slot of each frame
     expected = torch.stack([actions[k][0, 0] for k in range(5, 20)])
     torch.testing.assert_close(prev_action[0, :, 0], expected)
+
+
+# ------------------------------------------------------------------ learning aids of the fixed learner
+
+
+def test_a_robot_that_stood_and_falls_ends_its_episode():
+    env = make_env(4, randomize=False)
+    env.reset_envs(np.arange(4), "stand")
+    env.step(torch.zeros(4, 10))
+    assert env.has_stood.all()
+    lying = env.pose_bank.sample("supine", env.rng)
+    env.state[1, env._qpos] = lying  # knocked flat in one step (the env keeps has_stood for robot 1)
+    obs, _, dones, extras = env.step(torch.zeros(4, 10))
+    assert dones.tolist() == [False, True, False, False]
+    assert not extras["time_outs"][1], "a fall is terminal, not a time-out"
+    assert extras["log"]["Episode/fell_after_standing"].tolist() == [1.0]
+    assert extras["log"]["Episode/success"].tolist() == [0.0]
+    assert not env.has_stood[1]  # the new episode has not stood yet
+
+
+def test_fall_termination_can_be_switched_off_and_spares_robots_that_never_stood():
+    env = make_env(2, randomize=False)
+    env.cfg.termination.fall_after_stand = False
+    env.reset_envs(np.arange(2), "stand")
+    env.step(torch.zeros(2, 10))
+    env.state[0, env._qpos] = env.pose_bank.sample("prone", env.rng)
+    assert not env.step(torch.zeros(2, 10))[2].any()
+    env.cfg.termination.fall_after_stand = True
+    env.reset_envs(np.arange(2), "supine")  # lying from the start: never stood, never terminated
+    for _ in range(10):
+        assert not env.step(torch.zeros(2, 10))[2].any()
+
+
+def test_the_unassisted_probe_runs_the_real_task():
+    cfg = small_env_cfg(probe_fraction=0.25)
+    cfg.terrain.slope_fraction = 1.0
+    cfg.resets.arbitrary_fraction, cfg.resets.stand_fraction, cfg.resets.crouch_fraction = 0.0, 0.5, 0.5
+    env = FallRecoveryEnv(cfg, num_envs=64, seed=0)
+    env.schedule.set_iteration(0)  # a training run at its start: randomization at ramp_start_scale
+    env.reset_envs(np.arange(64))
+    probe = env.probe
+    assert probe.sum() == 16 and probe[-16:].all()
+    names = np.array(env.posture_order)[env.posture_id]
+    assert set(names[probe]) <= {"supine", "prone", "left", "right"}
+    assert set(names[~probe]) <= {"stand", "crouch"}
+    assert (env.params.slope[probe] == 0).all() and (env.params.slope[~probe] > 0).all()
+    kp = env.params.kp_scale  # U(0.8, 1.2) at full width; the ramp starts at a quarter of it
+    assert np.abs(kp[~probe] - 1).max() <= cfg.curriculum.ramp_start_scale * 0.2 + 1e-9
+    assert np.ptp(kp[probe]) > 0.1
+    forces = []
+    run = env._rollout.rollout
+
+    def spy(models, datas, initial_state, control, **kw):
+        forces.append(control[:, 0, env.model.nu:].reshape(64, env.model.nbody, 6)[:, env._base_body, 2].copy())
+        return run(models, datas, initial_state, control, **kw)
+
+    env._rollout.rollout = spy
+    env.step(torch.zeros(64, 10))
+    assert (forces[0][probe] == 0).all() and (forces[0][~probe] > 0).all(), "the assist must spare only the probe"
+
+
+def test_unassisted_success_is_logged_for_the_probe_only():
+    env = FallRecoveryEnv(small_env_cfg(probe_fraction=0.5), num_envs=4, seed=0)
+    env.episode_length_buf[:] = env.max_episode_length - 1
+    _, _, dones, extras = env.step(torch.zeros(4, 10))
+    assert dones.all()
+    assert len(extras["log"]["Episode/unassisted_success"]) == 2 and len(extras["log"]["Episode/success"]) == 2
+
+
+def test_training_schedule_withdraws_the_assist_and_ramps_randomization():
+    cfg = small_env_cfg()
+    c = cfg.curriculum
+    c.assist_zero_iteration, c.ramp_full_iteration, c.ramp_start_scale = 100, 50, 0.2
+    env = FallRecoveryEnv(cfg, num_envs=2, seed=0)
+    assert env.assist_fraction == c.assist_force_init and env.schedule.randomization_scale == 1.0  # not training
+    env.schedule.set_iteration(0)
+    assert env.assist_fraction == pytest.approx(c.assist_force_init) and env.schedule.randomization_scale == 0.2
+    env.schedule.set_iteration(25)
+    assert env.assist_fraction == pytest.approx(0.75 * c.assist_force_init)
+    assert env.schedule.randomization_scale == pytest.approx(0.6)
+    env.schedule.set_iteration(100)
+    assert env.assist_fraction == 0.0 and env.schedule.randomization_scale == 1.0
+    env.assist.fraction = 0.1  # the success-gated decay also still applies: the smaller of the two wins
+    env.schedule.set_iteration(10)
+    assert env.assist_fraction == 0.1
+
+
+def test_env_state_dict_resumes_the_random_stream_and_curricula():
+    a, b = FallRecoveryEnv(small_env_cfg(), num_envs=4, seed=0), FallRecoveryEnv(small_env_cfg(), num_envs=4, seed=5)
+    for _ in range(3):
+        a.step(torch.zeros(4, 10))
+    a.assist.fraction, a.velocity_curriculum.level = 0.3, 0.7
+    a.posture_curriculum.mean_height[:] = [0.1, 0.2, 0.3, 0.25]
+    a.schedule.set_iteration(42)
+    b.load_state_dict(a.state_dict())
+    assert (b.assist.fraction, b.velocity_curriculum.level, b.schedule.iteration) == (0.3, 0.7, 42)
+    np.testing.assert_array_equal(b.posture_curriculum.mean_height, a.posture_curriculum.mean_height)
+    a.reset_envs(np.arange(4))
+    b.reset_envs(np.arange(4))
+    np.testing.assert_array_equal(a.posture_id, b.posture_id)
+    np.testing.assert_array_equal(a.params.friction, b.params.friction)
+    np.testing.assert_array_equal(a.qpos, b.qpos)
+
+
+def test_crouched_starts_are_on_their_feet_with_bent_knees():
+    env = make_env(32, randomize=False)
+    env.reset_envs(np.arange(32), "crouch")
+    s = env.snapshot
+    knee = [env.robot.joint_names.index(n) for n in ("left_knee", "right_knee")]
+    assert (s.q[:, knee] > env.robot.default_pose[knee] + 0.1).mean() > 0.8
+    assert (s.contacts[:, :2] > 0).all(1).mean() > 0.5, "both feet should touch the ground in most crouches"
+    assert (s.base_height > env.robot.stage2_base_height).mean() > 0.8
+    assert (env.recovery_time == 0).all(), "crouched starts are not paced by phi(t)"
+
+
+def test_low_friction_slopes_do_not_explode():
+    """Friction 0.1-0.2 on 15 degree slopes under flailing actions: with 8 solver iterations 17 of 400 robots went
+    unstable within 3 s; the MJCF's 20 iterations gave 0."""
+    cfg = small_env_cfg()
+    r = cfg.randomization
+    for name in ("base_mass_delta_kg", "link_mass_scale", "com_offset_m", "motor_strength", "kp_scale", "kd_scale",
+                 "restitution", "action_latency_s", "obs_latency_s"):
+        setattr(r, name, None)
+    r.friction, r.push_mps = (0.1, 0.2), None
+    cfg.terrain.slope_fraction, cfg.terrain.slope_deg = 1.0, (15.0, 15.0)
+    cfg.termination.fall_after_stand = False
+    env = FallRecoveryEnv(cfg, num_envs=200, seed=0)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(150):
+        env.step(torch.randn(200, 10, generator=g))
+    assert env.unstable_count == 0

@@ -13,6 +13,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from fake_env import FakeFallEnv, fake_env_factory
@@ -77,6 +78,7 @@ def test_cpu_preset_keeps_the_method_and_changes_only_sizes():
         "critic_hidden",
         "num_learning_epochs",
         "bf16_autocast",
+        "l2c2_fraction",  # how much of each mini-batch eq. 13 sees (same loss in expectation)
         "name",
     }
 
@@ -167,12 +169,58 @@ def test_run_directory_contents(tmp_path):
         assert tag in scalars, tag
         assert [s for s, _ in scalars[tag]] == [1, 2, 3]
     for tag in ("Train/mean_reward", "Train/mean_episode_length", "Train/success_rate", "Episode/success"):
-        assert [s for s, _ in scalars[tag]] == [2, 3], tag  # episodes first end in iteration 2
+        # desynchronized starts (random_initial_episode_time): some episodes already end in iteration 1
+        assert [s for s, _ in scalars[tag]] == [1, 2, 3], tag
     policy = load_policy(out / "policy.pt")
     assert policy.metadata["joint_names"][0] == "left_hip_yaw" and len(policy.metadata["kp"]) == 10
     assert policy.metadata["n_experts"] == 6 and policy.metadata["preset"] == "cpu"
     assert (out / "policy.onnx").stat().st_size > 0
     assert policy.act(torch.zeros(2, 540)).actions.shape == (2, 10)
+
+
+def test_a_fresh_run_spreads_episode_times_and_a_resume_does_not(tmp_path):
+    env_holder = []
+
+    def factory(cfg, n, seed):
+        env_holder.append(FakeFallEnv(cfg, n, seed, episode_length=1000))
+        return env_holder[-1]
+
+    preset = tiny_preset(save_interval=1)
+    Trainer(preset, tmp_path, 64, 0, env_factory=factory, export_on_finish=False).learn(1)
+    first = env_holder[-1].episode_length_buf
+    assert len(set(first.tolist())) > 20, "episode times were not spread over the episode"
+    resumed = Trainer(preset, tmp_path, 64, 0, resume=True, env_factory=factory, export_on_finish=False)
+    resumed.learn(2)
+    assert env_holder[-1].episode_length_buf.unique().tolist() == [preset.algo.num_steps_per_env]
+
+
+def test_real_env_run_logs_unassisted_success_and_resumes_the_env_state(tmp_path):
+    """On the real env: the probe slice's success reaches TensorBoard and the progress line, and a resume
+    continues the env's random stream, curricula and schedule from the checkpoint (not from a fresh env)."""
+    from conftest import small_env_cfg
+
+    from fallrec.training.sim.env import FallRecoveryEnv
+
+    def real_env(cfg, num_envs, seed):
+        cfg.resets.bank_size_per_posture = small_env_cfg().resets.bank_size_per_posture
+        cfg.episode_s = 0.3  # episodes end inside every iteration
+        return FallRecoveryEnv(cfg, num_envs=num_envs, seed=seed)
+
+    preset = tiny_preset(save_interval=2)
+    first = Trainer(preset, tmp_path, 16, 0, env_factory=real_env, export_on_finish=False)
+    first.learn(2)
+    line = first._log({}, 1.0, 1.0, 1)
+    assert "unassisted" in line and first.stats.unassisted_success_rate is not None
+    saved = first.env.state_dict()
+    assert saved["schedule_iteration"] == 1
+    first.close()
+    resumed = Trainer(preset, tmp_path, 16, 0, resume=True, env_factory=real_env, export_on_finish=False)
+    state = resumed.env.state_dict()
+    assert state["rng"] == saved["rng"] and state["schedule_iteration"] == 1
+    np.testing.assert_array_equal(state["posture_mean_height"], saved["posture_mean_height"])
+    resumed.learn(3)
+    assert "Train/unassisted_success" in tb_scalars(tmp_path)
+    resumed.close()
 
 
 def test_refuses_to_overwrite_a_run_without_resume(tmp_path):
@@ -292,21 +340,29 @@ def test_two_process_gloo_run_ends_with_identical_parameters(tmp_path):
     assert read_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt", "fallrec-train")["run"]["world_size"] == 2
 
 
+def greedy_return(alg, steps: int = 40, n: int = 64) -> float:
+    """Mean return of the policy's mean action on fixed starts of the toy task (no exploration noise)."""
+    env = FakeFallEnv(None, n, seed=123, episode_length=steps)
+    obs, total = env.get_observations(), torch.zeros(n)
+    with torch.inference_mode():
+        for _ in range(steps):
+            obs, reward, _, _ = env.step(alg.actor(obs))
+            total += reward
+    return total.mean().item()
+
+
 def test_fake_task_learning_improves_return(tmp_path):
-    """The full PPO + MoE + aux + L2C2 stack learns the toy task: return and success rise within 30 iterations."""
+    """The full PPO + MoE + aux + L2C2 stack learns the toy task: the mean action's return on fixed starts rises
+    from ~0 (untrained: x stays where it starts) towards the optimum 40 within 60 iterations (measured 20-26 over
+    seeds 0-3). Judged without the action noise, so it measures what was learned, not how much noise is left."""
     torch.manual_seed(0)
     preset = tiny_preset(save_interval=100)
     preset.algo.num_steps_per_env = 16
     trainer = Trainer(preset, tmp_path, 32, 0, env_factory=fake_env_factory, export_on_finish=False)
-    trainer.learn(3)
-    early, early_success = trainer.stats.mean_return, trainer.stats.success_rate
-    trainer.stats.returns.clear()
-    trainer.stats.success.clear()
-    trainer.learn(30)
-    late = statistics.fmean(list(trainer.stats.returns)[-32:])  # the last round of episodes (32 envs)
-    success = statistics.fmean(list(trainer.stats.success)[-32:])
-    assert late > early + 15.0, (early, late)
-    assert success > early_success + 0.1, (early_success, success)
+    before = greedy_return(trainer.alg)
+    trainer.learn(60)
+    after = greedy_return(trainer.alg)
+    assert after > before + 10.0, (before, after)
 
 
 @pytest.mark.slow

@@ -5,7 +5,10 @@
      (biped10.toml) carries everything the learning code needs to know about the robot. -->
 <mujoco model="biped10">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.005" integrator="implicitfast" cone="pyramidal" iterations="8" ls_iterations="6">
+  <!-- iterations 20, not 8: with 8, low friction (0.1-0.2, below tan 15 deg) on 15 deg slopes left the contact
+       solver unconverged and 17 of 400 flailing robots exploded within 3 s; 20 gave 0 at the same speed (the
+       solver stops early once converged). README, "Unstable robots". -->
+  <option timestep="0.005" integrator="implicitfast" cone="pyramidal" iterations="20" ls_iterations="6">
     <flag eulerdamp="disable"/>
   </option>
   <size memory="2M"/>
@@ -127,7 +130,7 @@
   </actuator>
 
   <!-- Everything observations and rewards need comes back in rollout's sensordata; the order here is
-       the layout that training/sensors.py reads by name. -->
+       the layout that training/sim/snapshot.py (SensorLayout) reads by name. -->
   <sensor>
     <jointpos name="q_left_hip_yaw" joint="left_hip_yaw"/>
     <jointpos name="q_left_hip_roll" joint="left_hip_roll"/>

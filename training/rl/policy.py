@@ -15,11 +15,15 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from rsl_rl.models import MLPModel
-from rsl_rl.modules import EmpiricalNormalization
+from rsl_rl.modules import EmpiricalNormalization, GaussianDistribution
 from tensordict import TensorDict
 
 HISTORY_LEN = 15
 PROPRIO_DIM = 36
+
+
+# Action noise of checkpoints written before PolicyCfg had std_range / upright_std_scale.
+LEGACY_NOISE = {"std_range": (1e-6, 1e6), "upright_std_scale": 1.0}
 
 
 @dataclass
@@ -37,7 +41,14 @@ class PolicyCfg:
     use_cnn: bool = True  # False: gate sees [h_hat, p_t] (newest frame) instead of the temporal latent
     history_len: int = HISTORY_LEN
     proprio_dim: int = PROPRIO_DIM
-    init_std: float = 1.0
+    init_std: float = 0.5
+    # Action noise (UprightScaledGaussian): the learned std is clamped to `std_range` and multiplied by
+    # `upright_std_scale` once the torso's observed uprightness (-g_z of the newest frame) is above the upper of
+    # `std_scale_uprightness` (linear in between). Balancing needs quiet targets and lying needs wide
+    # exploration; one shared std grew to 1.0-1.5 in earlier runs, at which no robot can balance.
+    std_range: tuple[float, float] = (0.05, 0.8)
+    upright_std_scale: float = 0.3
+    std_scale_uprightness: tuple[float, float] = (0.5, 0.9)
     batched_experts: bool = True  # one bmm per layer; measured faster than a loop (training/rl/bench_policy.py)
 
     def __post_init__(self) -> None:
@@ -46,10 +57,28 @@ class PolicyCfg:
         self.expert_hidden = tuple(self.expert_hidden)
         self.estimator_hidden = tuple(self.estimator_hidden)
         self.gate_hidden = tuple(self.gate_hidden)
+        self.std_range = tuple(self.std_range)
+        self.std_scale_uprightness = tuple(self.std_scale_uprightness)
+        if not 0 < self.std_range[0] <= self.init_std <= self.std_range[1]:
+            raise ValueError(f"PolicyCfg: need 0 < std_range[0] <= init_std <= std_range[1], got init_std "
+                             f"{self.init_std}, std_range {self.std_range}")
+        if not 0 < self.upright_std_scale <= 1:
+            raise ValueError(f"PolicyCfg.upright_std_scale must lie in (0, 1], got {self.upright_std_scale}")
+        if not self.std_scale_uprightness[0] < self.std_scale_uprightness[1]:
+            raise ValueError(f"PolicyCfg.std_scale_uprightness must be increasing, got {self.std_scale_uprightness}")
 
     @property
     def obs_dim(self) -> int:
         return self.history_len * self.proprio_dim
+
+    @classmethod
+    def from_dict(cls, data: dict) -> PolicyCfg:
+        """A saved config. One saved before the action-noise fields existed gets the noise it was trained with:
+        rsl-rl's unbounded, state-independent std."""
+        data = dict(data)
+        if "std_range" not in data:
+            data.update(LEGACY_NOISE)
+        return cls(**data)
 
 
 class HeadOutput(NamedTuple):
@@ -193,6 +222,28 @@ class PolicyHead(nn.Module):
         return self.forward_all(obs).actions
 
 
+class UprightScaledGaussian(GaussianDistribution):
+    """rsl-rl's Gaussian (scalar std, clamped to `std_range`) times a factor of the torso's uprightness u:
+    1 below `uprightness[0]`, `upright_scale` above `uprightness[1]`, linear between. u is read from the raw
+    observation (not a learned estimate), so the stored and recomputed log-probs of a sample use the same std.
+    The actor sets `self.upright` before each `update`; without it the factor is 1."""
+
+    def __init__(self, output_dim: int, init_std: float = 1.0, std_range: tuple[float, float] = (1e-6, 1e6),
+                 upright_scale: float = 1.0, uprightness: tuple[float, float] = (0.5, 0.9)) -> None:
+        super().__init__(output_dim, init_std=init_std, std_range=std_range)
+        self.upright_scale, self.uprightness = upright_scale, uprightness
+        self.upright: torch.Tensor | None = None
+
+    def update(self, mlp_output: torch.Tensor) -> None:
+        super().update(mlp_output)
+        if self.upright is None or self.upright_scale == 1.0:
+            return
+        lo, hi = self.uprightness
+        rise = ((self.upright - lo) / (hi - lo)).clamp(0.0, 1.0).unsqueeze(-1)
+        factor = 1.0 - (1.0 - self.upright_scale) * rise
+        self._distribution = torch.distributions.Normal(mlp_output, self._distribution.stddev * factor)
+
+
 class MoEActorModel(MLPModel):
     """rsl-rl actor whose `mlp` is a PolicyHead. After each forward, `last_output` holds gate and height.
 
@@ -221,6 +272,9 @@ class MoEActorModel(MLPModel):
         self.last_output = self.mlp.forward_all(self.get_latent(obs))
         mean = self.last_output.actions
         if stochastic_output:
+            if isinstance(self.distribution, UprightScaledGaussian):
+                # -g_z of the newest frame: projected gravity is the last 3 values of the history
+                self.distribution.upright = -obs["policy"][:, -1].float()
             self.distribution.update(mean)
             return self.distribution.sample()
         return self.distribution.deterministic_output(mean)

@@ -126,7 +126,7 @@ def _cfg_from_dict(data: dict, source: str) -> PolicyCfg:
     if unknown:
         raise CheckpointError(f"{source}: policy config has fields this code does not know: {unknown}")
     try:
-        return PolicyCfg(**data)
+        return PolicyCfg.from_dict(data)
     except (TypeError, ValueError) as err:
         raise CheckpointError(f"{source}: invalid policy config: {err}") from err
 

@@ -7,9 +7,9 @@ the same backward pass. Rollout (`act`, `process_env_step`, `compute_returns`) i
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from functools import partial
 
 import torch
 import torch.nn as nn
@@ -19,7 +19,7 @@ from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
 
 from fallrec.training.rl import aux_losses
-from fallrec.training.rl.policy import HeadOutput, MoEActorModel, PolicyCfg
+from fallrec.training.rl.policy import HeadOutput, MoEActorModel, PolicyCfg, UprightScaledGaussian
 from fallrec.training.rl.presets import AlgoCfg
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["critic"]}
@@ -27,11 +27,26 @@ HEIGHT_KEY = "height"  # obs group with the privileged base height (N, 1): the e
 
 
 @dataclass
-class L2C2Batch:
-    """Mini-batch partner data for eq. 13: the next observation and whether (s_t, s_t+1) is one episode."""
+class ModelInputs:
+    """What the models read for one mini-batch. The observation normalizers change only after an update, so the
+    rollout is normalized once per update (`get_latent`, as each forward would); the L2C2 partner s_t+1 of a row
+    is the row N further on (same env, next step)."""
 
-    next_observations: TensorDict
-    valid: torch.Tensor  # (B,) bool: transition t not terminal (not done) and s_t+1 stored in this rollout
+    rows: torch.Tensor  # (B,) storage rows t * N + n of the mini-batch
+    actor: torch.Tensor  # (B, D_a) normalized actor input of s_t
+    critic: torch.Tensor  # (B, D_c) normalized critic input
+    upright: torch.Tensor | None  # (B,) UprightScaledGaussian's input (-g_z of the newest frame), else None
+    height: torch.Tensor | None  # (B,) the estimator's label (eq. 3), None without a "height" obs group
+    next_rows: torch.Tensor  # (B,) row of s_t+1 (clamped into the rollout where there is none)
+    next_valid: torch.Tensor  # (B,) bool: transition t not terminal (not done) and s_t+1 stored in this rollout
+    next_actor: torch.Tensor | None  # (M, D_a) s_t+1 of the first M rows (M: AlgoCfg.l2c2_fraction of B)
+    next_critic: torch.Tensor | None  # (M, D_c)
+
+
+def _l2c2_sum(out: torch.Tensor, out_interp: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Sum over the valid rows of ||f(s) - f(s_hat)||^2 (aux_losses.masked_l2c2 before its division)."""
+    sq = (out.float() - out_interp.float()).square().reshape(out.shape[0], -1).sum(-1)
+    return (sq * valid.float()).sum()
 
 
 class MoEPPO(PPO):
@@ -67,6 +82,8 @@ class MoEPPO(PPO):
             device=device,
             multi_gpu_cfg=multi_gpu_cfg,
         )
+        if not 0.0 < cfg.l2c2_fraction <= 1.0:
+            raise ValueError(f"AlgoCfg.l2c2_fraction must lie in (0, 1], got {cfg.l2c2_fraction}")
         self.cfg = cfg
         # Fused Adam: one kernel per step instead of ~10 per parameter (the unfused step cost ~10% of an update).
         # The estimator has its own Adam at a fixed lr (eq. 3), so the adaptive-KL schedule does not move it.
@@ -76,6 +93,14 @@ class MoEPPO(PPO):
         est_params = self.actor.estimator_parameters()
         self.estimator_optimizer = torch.optim.Adam(est_params, lr=cfg.estimator_lr, fused=True) if est_params else None
         self.gate_usage: torch.Tensor | None = None  # (E,) mean gate weights over the last update
+        # The networks as the update calls them: eager, or torch.compile'd (AlgoCfg.torch_compile). act() and
+        # checkpoints always use the modules themselves.
+        self._head_fn: Callable[[torch.Tensor], HeadOutput] = self.actor.mlp.forward_all
+        self._value_fn: Callable[[torch.Tensor], torch.Tensor] = self.critic.mlp
+        self._compile_unproven = cfg.torch_compile  # True until a compiled mini-batch step has gone through
+        if cfg.torch_compile:
+            self._head_fn = torch.compile(self.actor.mlp.forward_all)
+            self._value_fn = torch.compile(self.critic.mlp)
 
     @classmethod
     def build(
@@ -89,7 +114,9 @@ class MoEPPO(PPO):
         device: str = "cpu",
         multi_gpu_cfg: dict | None = None,
     ) -> MoEPPO:
-        distribution = {"class_name": "rsl_rl.modules:GaussianDistribution", "init_std": policy_cfg.init_std}
+        distribution = {"class_name": "fallrec.training.rl.policy:UprightScaledGaussian",
+                        "init_std": policy_cfg.init_std, "std_range": policy_cfg.std_range,
+                        "upright_scale": policy_cfg.upright_std_scale, "uprightness": policy_cfg.std_scale_uprightness}
         actor = MoEActorModel(obs, OBS_GROUPS, "actor", num_actions, policy_cfg, True, distribution)
         critic = MLPModel(obs, OBS_GROUPS, "critic", 1, critic_hidden, "elu", obs_normalization=True)
         storage = RolloutStorage("rl", num_envs, algo_cfg.num_steps_per_env, obs, [num_actions], device)
@@ -104,33 +131,68 @@ class MoEPPO(PPO):
         with self._autocast():
             return super().act(obs)
 
-    def _mini_batches(self) -> Iterator[tuple[RolloutStorage.Batch, L2C2Batch]]:
-        """rsl_rl's mini_batch_generator (same single permutation reused each epoch), plus L2C2 partners."""
+    def _mini_batches(self) -> Iterator[tuple[RolloutStorage.Batch, ModelInputs]]:
+        """rsl_rl's mini_batch_generator (one permutation, reused every epoch), plus L2C2 partners.
+
+        The rollout is gathered in permutation order once per update, so every mini-batch of every epoch is a slice,
+        and the model inputs are normalized then (as each forward's get_latent would: the normalizers change only
+        after the update). L2C2 pairs the first M rows of each mini-batch with their s_t+1, gathered once too.
+        """
         st = self.storage
         n_envs, total = st.num_envs, st.num_envs * st.num_transitions_per_env
         mb_size = total // self.num_mini_batches
         indices = torch.randperm(self.num_mini_batches * mb_size, device=self.device)
-        obs = st.observations.flatten(0, 1)  # row t * N + n is step t of env n
-        actions, values, returns = st.actions.flatten(0, 1), st.values.flatten(0, 1), st.returns.flatten(0, 1)
-        old_log_prob, advantages = st.actions_log_prob.flatten(0, 1), st.advantages.flatten(0, 1)
-        old_params = tuple(p.flatten(0, 1) for p in st.distribution_params)  # type: ignore[union-attr]
-        rows = torch.arange(total, device=self.device)
-        # s_t+1 of row r is row r + N; valid only if step t did not end the episode and t + 1 < T.
-        next_valid = (st.dones.flatten(0, 1).squeeze(-1) == 0) & (rows < total - n_envs)
+        num_l2c2 = self._l2c2_rows(mb_size) if self.cfg.use_l2c2 else 0
+        # Row t * N + n is step t of env n: s_t+1 of row r is row r + N, a transition only if step t did not end
+        # the episode and t + 1 < T.
+        next_idx = (indices + n_envs).clamp(max=total - 1)
+        next_valid = (st.dones.flatten(0, 1).squeeze(-1)[indices] == 0) & (indices < total - n_envs)
+        all_obs = st.observations.flatten(0, 1)
+        obs = all_obs[indices]
+
+        def take(t: torch.Tensor) -> torch.Tensor:
+            return t.flatten(0, 1)[indices]
+
+        actions, values, returns = take(st.actions), take(st.values), take(st.returns)
+        old_log_prob, advantages = take(st.actions_log_prob), take(st.advantages)
+        old_params = tuple(take(p) for p in st.distribution_params)  # type: ignore[union-attr]
+        with torch.no_grad():
+            actor_in, critic_in = self.actor.get_latent(obs), self.critic.get_latent(obs)
+            next_actor = next_critic = None
+            if num_l2c2:  # the first M positions of every mini-batch, in mini-batch order
+                first = torch.arange(self.num_mini_batches, device=self.device)[:, None] * mb_size
+                next_obs = all_obs[next_idx[(first + torch.arange(num_l2c2, device=self.device)).reshape(-1)]]
+                next_actor, next_critic = self.actor.get_latent(next_obs), self.critic.get_latent(next_obs)
+        # MoEActorModel.forward's input to UprightScaledGaussian: projected gravity is the last 3 values of "policy"
+        upright = -obs["policy"][:, -1].float() if isinstance(self.actor.distribution, UprightScaledGaussian) else None
+        height = obs[HEIGHT_KEY].reshape(-1).float() if HEIGHT_KEY in obs.keys() else None
         for _ in range(self.num_learning_epochs):
             for i in range(self.num_mini_batches):
-                idx = indices[i * mb_size : (i + 1) * mb_size]
+                rows, l2c2_rows = slice(i * mb_size, (i + 1) * mb_size), slice(i * num_l2c2, (i + 1) * num_l2c2)
                 batch = RolloutStorage.Batch(
-                    observations=obs[idx],
-                    actions=actions[idx],
-                    values=values[idx],
-                    advantages=advantages[idx],
-                    returns=returns[idx],
-                    old_actions_log_prob=old_log_prob[idx],
-                    old_distribution_params=tuple(p[idx] for p in old_params),
+                    actions=actions[rows],
+                    values=values[rows],
+                    advantages=advantages[rows],
+                    returns=returns[rows],
+                    old_actions_log_prob=old_log_prob[rows],
+                    old_distribution_params=tuple(p[rows] for p in old_params),
                 )
-                partner = L2C2Batch(obs[(idx + n_envs).clamp(max=total - 1)], next_valid[idx])
-                yield batch, partner
+                inputs = ModelInputs(
+                    rows=indices[rows],
+                    actor=actor_in[rows],
+                    critic=critic_in[rows],
+                    upright=upright[rows] if upright is not None else None,
+                    height=height[rows] if height is not None else None,
+                    next_rows=next_idx[rows],
+                    next_valid=next_valid[rows],
+                    next_actor=next_actor[l2c2_rows] if next_actor is not None else None,
+                    next_critic=next_critic[l2c2_rows] if next_critic is not None else None,
+                )
+                yield batch, inputs
+
+    def _l2c2_rows(self, batch_size: int) -> int:
+        """M, the rows of a mini-batch of B that L2C2 (eq. 13) is evaluated on: l2c2_fraction of B, at least 1."""
+        return batch_size if self.cfg.l2c2_fraction >= 1.0 else max(1, round(self.cfg.l2c2_fraction * batch_size))
 
     def _adapt_learning_rate(self, batch: RolloutStorage.Batch, distribution_params: tuple) -> float:
         """rsl_rl's adaptive-KL rule, unchanged; returns the mean KL."""
@@ -164,13 +226,34 @@ class MoEPPO(PPO):
             value_loss = (batch.returns - values).pow(2).mean()
         return surrogate.mean(), value_loss
 
-    def _losses(self, batch: RolloutStorage.Batch, partner: L2C2Batch) -> tuple[torch.Tensor, dict, HeadOutput]:
-        """Total loss of one mini-batch, its named terms (logged) and the head's output on the batch."""
+    def _losses(
+        self, batch: RolloutStorage.Batch, inputs: ModelInputs, u: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict, HeadOutput]:
+        """Total loss of one mini-batch, its named terms (logged) and the head's output on the batch.
+
+        L2C2 (eq. 13) interpolates the normalized inputs (the normalizer is affine per feature, so this is the
+        normalized interpolated observation) and evaluates s_hat in the same actor and critic calls as s, on
+        [s; s_hat]. `u` (M,) fixes the interpolation weights (tests); otherwise drawn from U(0, 1).
+        """
         cfg, terms = self.cfg, {}
-        self.actor(batch.observations, stochastic_output=True)
-        head = self.actor.last_output
+        b = inputs.actor.shape[0]
+        actor_in, critic_in = inputs.actor, inputs.critic
+        l2c2 = cfg.use_l2c2 and inputs.next_actor is not None
+        if l2c2:
+            m = inputs.next_actor.shape[0]
+            u = torch.rand(m, device=self.device) if u is None else u
+            actor_hat = aux_losses.interpolate_states(actor_in[:m], inputs.next_actor, u)
+            critic_hat = aux_losses.interpolate_states(critic_in[:m], inputs.next_critic, u)
+            actor_in, critic_in = torch.cat([actor_in, actor_hat]), torch.cat([critic_in, critic_hat])
+        out = self._head_fn(actor_in)  # the actor's network on normalized inputs (forward minus normalizer)
+        values_all = self._value_fn(critic_in).float()
+        head = HeadOutput(*(t[:b] if t is not None else None for t in out))
+        values = values_all[:b]
+        self.actor.last_output = head
+        if isinstance(self.actor.distribution, UprightScaledGaussian):
+            self.actor.distribution.upright = inputs.upright
+        self.actor.distribution.update(head.actions)  # no sample drawn: the update needs only log-probs
         log_prob = self.actor.get_output_log_prob(batch.actions)
-        values = self.critic(batch.observations).float()
         if self.desired_kl is not None and self.schedule == "adaptive":
             terms["kl"] = torch.tensor(self._adapt_learning_rate(batch, self.actor.output_distribution_params))
         terms["surrogate"], terms["value"] = self._ppo_loss(batch, values, log_prob)
@@ -183,17 +266,16 @@ class MoEPPO(PPO):
             if cfg.use_aux_loss:
                 loss = loss + cfg.lambda_balance * terms["balance"] + cfg.lambda_div * terms["diversity"]
 
-        if cfg.use_l2c2:  # eq. 13 on s_hat between s_t and s_t+1
-            u = torch.rand(batch.observations.batch_size[0], device=self.device)
-            s_hat = batch.observations.apply(partial(aux_losses.interpolate_states, u=u), partner.next_observations)
-            mean_hat = self.actor(s_hat)  # deterministic mean; leaves the sampled distribution intact
-            terms["l2c2_policy"] = aux_losses.masked_l2c2(head.actions, mean_hat, partner.valid)
-            terms["l2c2_value"] = aux_losses.masked_l2c2(values, self.critic(s_hat), partner.valid)
+        if l2c2:  # eq. 13 on s_hat between s_t and s_t+1, for the first M rows
+            valid = inputs.next_valid[:m]
+            # masked_l2c2 over all B rows when M = B; for M < B the same in expectation over the random M rows
+            count = inputs.next_valid.float().sum().clamp_min(1.0) * (m / b)
+            terms["l2c2_policy"] = _l2c2_sum(head.actions[:m], out.actions[b:], valid) / count
+            terms["l2c2_value"] = _l2c2_sum(values[:m], values_all[b:], valid) / count
             loss = loss + cfg.lambda_pi * terms["l2c2_policy"] + cfg.lambda_v * terms["l2c2_value"]
 
         if head.height is not None:  # eq. 3; only the estimator sees this gradient (estimate detached)
-            target = batch.observations[HEIGHT_KEY].reshape(-1).float()
-            terms["height_mse"] = (head.height - target).square().mean()
+            terms["height_mse"] = (head.height - inputs.height).square().mean()
             loss = loss + terms["height_mse"]
         return loss, terms, head
 
@@ -209,15 +291,37 @@ class MoEPPO(PPO):
         for opt in optimizers:
             opt.step()
 
+    def _mini_batch_step(self, batch: RolloutStorage.Batch, inputs: ModelInputs) -> tuple[dict, HeadOutput]:
+        with self._autocast():
+            loss, terms, head = self._losses(batch, inputs)
+        self._step(loss)
+        return terms, head
+
+    def _guarded_step(self, batch: RolloutStorage.Batch, inputs: ModelInputs) -> tuple[dict, HeadOutput]:
+        """The first compiled step compiles (forward when called, backward in loss.backward()). If that fails (no
+        C++ compiler, an inductor bug), warn, go eager for good and redo the step: no optimizer has stepped yet."""
+        if not self._compile_unproven:
+            return self._mini_batch_step(batch, inputs)
+        learning_rate = self.learning_rate  # the adaptive-KL rule may already have moved it
+        try:
+            result = self._mini_batch_step(batch, inputs)
+        except Exception as err:  # any compiler failure falls back to the eager path
+            warnings.warn(f"torch.compile failed, the update runs eagerly: {type(err).__name__}: {err}", stacklevel=2)
+            self._head_fn, self._value_fn = self.actor.mlp.forward_all, self.critic.mlp
+            self.learning_rate = learning_rate
+            for group in self.optimizer.param_groups:
+                group["lr"] = learning_rate
+            result = self._mini_batch_step(batch, inputs)
+        self._compile_unproven = False
+        return result
+
     def update(self) -> dict[str, float]:
-        sums: dict[str, float] = {}
+        sums: dict[str, torch.Tensor] = {}
         gate_sum = None
-        for batch, partner in self._mini_batches():
-            with self._autocast():
-                loss, terms, head = self._losses(batch, partner)
-            self._step(loss)
+        for batch, inputs in self._mini_batches():
+            terms, head = self._guarded_step(batch, inputs)
             for key, value in terms.items():
-                sums[key] = sums.get(key, 0.0) + float(value.detach())
+                sums[key] = sums[key] + value.detach() if key in sums else value.detach().float()
             if head.gate_weights is not None:
                 usage = head.gate_weights.detach().mean(0)
                 gate_sum = usage if gate_sum is None else gate_sum + usage
@@ -228,7 +332,7 @@ class MoEPPO(PPO):
         num_updates = self.num_learning_epochs * self.num_mini_batches
         self.gate_usage = gate_sum / num_updates if gate_sum is not None else None
         self.storage.clear()
-        return {key: value / num_updates for key, value in sums.items()}
+        return {key: float(value) / num_updates for key, value in sums.items()}
 
     def save(self) -> dict:
         saved = super().save()

@@ -35,7 +35,13 @@ class AlgoCfg:
     lambda_v: float = 0.1  # eq. 13
     use_aux_loss: bool = True
     use_l2c2: bool = True
+    # Share of each mini-batch that eq. 13 is evaluated on (its first rows, a uniformly random subset). Below 1 the
+    # L2C2 terms are scaled so that loss and gradient are the full-batch ones in expectation, with more variance.
+    l2c2_fraction: float = 1.0
     bf16_autocast: bool = False  # autocast the update's forward/backward to bf16 (CPU AMX)
+    # torch.compile (inductor) the actor and critic networks as the update calls them (fused elementwise ops).
+    # Only speed: not part of a run's identity (a run may be resumed either way); eager if compiling fails.
+    torch_compile: bool = False
 
 
 @dataclass
@@ -48,24 +54,34 @@ class Preset:
     # Dotted EnvCfg field -> value, applied on top of EnvCfg() (e.g. {"rewards.use_phi": False}).
     env_overrides: dict[str, Any] = field(default_factory=dict)
     save_interval: int = 50  # K: checkpoint every K iterations (a resumed run loses at most K)
+    # Start a fresh run with each robot at a random point of its first episode (rsl-rl's init_at_random_ep_len),
+    # so time-outs are spread out instead of every robot resetting in the same step.
+    random_initial_episode_time: bool = True
     iterations: int = 3000
 
 
+# Every training preset runs 1/8 of its robots on the real task (fallen starts, no aids): Train/unassisted_success.
+TRAINING_ENV = {"probe_fraction": 0.125}
+
+
 def _paper() -> Preset:
-    return Preset(name="paper", num_envs=4096)
+    return Preset(name="paper", num_envs=4096, env_overrides=dict(TRAINING_ENV))
 
 
 def _cpu() -> Preset:
     # Same architecture and losses, only sizes change: fewer envs, narrower experts / critic / estimator, two
     # PPO epochs. Why: the update is compute-bound on 2 cores. Per sample and epoch (actor twice for L2C2,
     # forward + backward) the 128-64-32 experts cost ~7 MFLOP and ran at 0.6k samples/s end to end; the
-    # 541 -> 6 x width first expert layer dominates, so width 64 and 2 epochs cut the update ~4x.
+    # 541 -> 6 x width first expert layer dominates, so width 64 and 2 epochs cut the update ~4x. L2C2 stays on
+    # the whole mini-batch: a quarter (AlgoCfg.l2c2_fraction = 0.25, the same loss in expectation) cut the update
+    # ~35 %, but on the assisted-rising probe (seed 0) it learned less: success 86 % vs 47 % after 70 iterations.
     return Preset(
         name="cpu",
         num_envs=512,
         policy=PolicyCfg(expert_hidden=(64, 32, 16), estimator_hidden=(64, 32), encoder_channels=16),
         algo=AlgoCfg(num_learning_epochs=2, bf16_autocast=False),
         critic_hidden=(128, 64, 32),
+        env_overrides=dict(TRAINING_ENV),
         save_interval=50,
     )
 
@@ -126,7 +142,7 @@ def preset_to_dict(preset: Preset) -> dict[str, Any]:
 
 def preset_from_dict(data: dict[str, Any]) -> Preset:
     data = dict(data)
-    policy = PolicyCfg(**data.pop("policy"))
+    policy = PolicyCfg.from_dict(data.pop("policy"))
     algo = AlgoCfg(**data.pop("algo"))
     data["critic_hidden"] = tuple(data["critic_hidden"])
     return Preset(policy=policy, algo=algo, **data)

@@ -19,7 +19,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
-import copy
 import dataclasses
 import hashlib
 import json
@@ -49,9 +48,8 @@ from fallrec.training.rl.policy_io import (
 from fallrec.training.rl.ppo import MoEPPO
 from fallrec.training.rl.presets import Preset, describe_presets, get_preset, preset_from_dict, preset_to_dict
 
-# Env objects whose state is the curriculum (posture distribution, assist force, velocity limits, sigma):
-# saved with each checkpoint so a resumed run does not restart its curricula.
-CURRICULUM_ATTRS = ("posture_curriculum", "success_window", "assist", "velocity_curriculum", "sigma")
+# Checkpoints before the env had state_dict() stored these env objects (curricula, sigma) pickled whole.
+LEGACY_CURRICULUM_ATTRS = ("posture_curriculum", "success_window", "assist", "velocity_curriculum", "sigma")
 
 
 @dataclass
@@ -141,6 +139,7 @@ class EpisodeStats:
         self.returns: deque[float] = deque(maxlen=100)
         self.lengths: deque[float] = deque(maxlen=100)
         self.success: deque[float] = deque(maxlen=200)
+        self.unassisted: deque[float] = deque(maxlen=256)  # the env's probe slice: the real task
         self.cur_return = torch.zeros(num_envs, device=device)
         self.cur_length = torch.zeros(num_envs, device=device)
         self.log_sums: dict[str, list[float]] = {}
@@ -159,6 +158,8 @@ class EpisodeStats:
             self.log_sums.setdefault(key, []).extend(values)
             if key == "Episode/success":
                 self.success.extend(values)
+            elif key == "Episode/unassisted_success":
+                self.unassisted.extend(values)
 
     def pop_log_means(self) -> dict[str, float]:
         means = {k: statistics.fmean(v) for k, v in self.log_sums.items() if v}
@@ -172,6 +173,10 @@ class EpisodeStats:
     @property
     def success_rate(self) -> float | None:
         return statistics.fmean(self.success) if self.success else None
+
+    @property
+    def unassisted_success_rate(self) -> float | None:
+        return statistics.fmean(self.unassisted) if self.unassisted else None
 
 
 class Trainer:
@@ -194,7 +199,7 @@ class Trainer:
         self.out = Path(out_dir)
         self.ckpt_dir = self.out / "checkpoints"
         self.console = console or Console(stderr=False)
-        identity = {k: v for k, v in preset_to_dict(preset).items() if k not in ("save_interval", "iterations")}
+        identity = preset_identity(preset)
         self.run_config = {
             "preset": identity,
             "num_envs": num_envs,
@@ -236,7 +241,7 @@ class Trainer:
             if not config_path.is_file():
                 raise CheckpointError(f"{self.out}: nothing to resume (no config.json)")
             saved = json.loads(config_path.read_text())
-            mismatch = _diff(saved.get("run", {}), self.run_config)
+            mismatch = _diff(_with_added_fields(saved.get("run", {})), self.run_config)
             if mismatch:
                 raise CheckpointError(f"{config_path}: the run was started with different settings: {mismatch}")
             return
@@ -265,8 +270,7 @@ class Trainer:
             "alg": self.alg.save(),
             "learning_rate": self.alg.learning_rate,
             "torch_rng": torch.get_rng_state(),
-            "env_curriculum": {a: copy.deepcopy(getattr(self.env, a)) for a in CURRICULUM_ATTRS
-                               if hasattr(self.env, a)},
+            "env_state": self.env.state_dict() if hasattr(self.env, "state_dict") else {},
         }
 
     def save_checkpoint(self) -> None:
@@ -282,7 +286,7 @@ class Trainer:
             self.console.print(f"{path}: no checkpoint yet (killed before iteration K), starting from 0")
             return
         data = read_checkpoint(path, TRAIN_FORMAT, map_location=self.device)
-        mismatch = _diff(data.get("run", {}), self.run_config)
+        mismatch = _diff(_with_added_fields(data.get("run", {})), self.run_config)
         if mismatch:
             raise CheckpointError(f"{path}: checkpoint is from a different run configuration: {mismatch}")
         alg_state = data["alg"]
@@ -291,10 +295,12 @@ class Trainer:
         self.alg.load(alg_state, strict=True)
         self.alg.learning_rate = data["learning_rate"]
         self.iteration, self.total_samples = data["iteration"], data["total_samples"]
-        torch.set_rng_state(data["torch_rng"])
-        torch.manual_seed(self.seed + self.dist.rank + 7919 * self.iteration)  # fresh noise after a resume
-        for name, obj in data.get("env_curriculum", {}).items():
-            setattr(self.env, name, obj)
+        torch.set_rng_state(data["torch_rng"])  # the same action-noise stream the run would have drawn
+        if data.get("env_state"):
+            self.env.load_state_dict(data["env_state"])
+        for name, obj in data.get("env_curriculum", {}).items():  # older checkpoints
+            if name in LEGACY_CURRICULUM_ATTRS:
+                setattr(self.env, name, obj)
 
     # ------------------------------------------------------------------------------------------ training
 
@@ -314,12 +320,17 @@ class Trainer:
         if self.dist.is_main:
             self._write_config()
         self.alg.train_mode()
+        if self.iteration == 0 and self.preset.random_initial_episode_time and hasattr(self.env, "episode_length_buf"):
+            buf = self.env.episode_length_buf
+            buf[:] = torch.randint_like(buf, high=int(self.env.max_episode_length))
         obs = self.env.get_observations().to(self.device)
         samples_per_it = self.num_envs * self.preset.algo.num_steps_per_env * self.dist.world_size
         bar = _progress(self.console, progress and self.dist.is_main)
         task = bar.add_task("train", total=total_iterations, completed=self.iteration) if bar else None
         try:
             while self.iteration < total_iterations:
+                if hasattr(self.env, "schedule"):
+                    self.env.schedule.set_iteration(self.iteration)
                 start = time.perf_counter()
                 obs = self._rollout(obs)
                 collect_time = time.perf_counter() - start
@@ -376,13 +387,17 @@ class Trainer:
                 w.add_scalar("Train/mean_episode_length", statistics.fmean(stats.lengths), it)
             if stats.success_rate is not None:
                 w.add_scalar("Train/success_rate", stats.success_rate, it)
+            if stats.unassisted_success_rate is not None:
+                w.add_scalar("Train/unassisted_success", stats.unassisted_success_rate, it)
         reward = f"{stats.mean_return:7.2f}" if stats.mean_return is not None else "    n/a"
-        success = f"{100 * stats.success_rate:5.1f}%" if stats.success_rate is not None else "  n/a"
+        success = _percent(stats.success_rate)
+        unassisted = _percent(stats.unassisted_success_rate)
+        std = alg.actor.output_std.mean().item()
         height = f"{height_cm:5.2f} cm" if height_cm is not None else "  n/a"
         gates = " ".join(f"{g:.2f}" for g in gate) or "n/a"
         return (f"it {it:5d} | {fps / 1000:5.1f}k samples/s (collect {collect_time:.2f}s learn {learn_time:.2f}s) | "
-                f"reward {reward} | success {success} | height err {height} | gate [{gates}] | "
-                f"lr {alg.learning_rate:.1e}")
+                f"reward {reward} | success {success} unassisted {unassisted} | std {std:.2f} | "
+                f"height err {height} | gate [{gates}] | lr {alg.learning_rate:.1e}")
 
     def _check_ranks_in_sync(self) -> None:
         """All ranks must end with the same parameters (averaged gradients, same updates); record the checksums."""
@@ -404,6 +419,10 @@ class Trainer:
         export_onnx(self.out / "policy.onnx", DeterministicPolicy.from_actor(self.alg.actor), metadata)
 
 
+def _percent(rate: float | None) -> str:
+    return f"{100 * rate:5.1f}%" if rate is not None else "  n/a"
+
+
 def parameter_digest(alg: MoEPPO) -> str:
     h = hashlib.sha256()
     for module in (alg.actor, alg.critic):
@@ -411,6 +430,33 @@ def parameter_digest(alg: MoEPPO) -> str:
             h.update(name.encode())
             h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
+
+
+# AlgoCfg fields that change only speed, not what is learned: left out of a run's identity (resume either way).
+SPEED_ONLY_ALGO_FIELDS = ("torch_compile",)
+# AlgoCfg fields added after runs were started, with the value such runs used: an older config reads as that.
+ADDED_ALGO_FIELDS = {"l2c2_fraction": 1.0}
+
+
+def preset_identity(preset: Preset) -> dict[str, Any]:
+    """The preset as a run's identity: what a resumed run must match (not save_interval, iterations, speed knobs)."""
+    identity = {k: v for k, v in preset_to_dict(preset).items() if k not in ("save_interval", "iterations")}
+    identity["algo"] = {k: v for k, v in identity["algo"].items() if k not in SPEED_ONLY_ALGO_FIELDS}
+    return identity
+
+
+def _with_added_fields(run: dict) -> dict:
+    """A saved run config with the AlgoCfg fields it predates filled in (their value for such runs)."""
+    algo = run.get("preset", {}).get("algo")
+    if not isinstance(algo, dict) or all(k in algo for k in ADDED_ALGO_FIELDS):
+        return run
+    return {**run, "preset": {**run["preset"], "algo": {**ADDED_ALGO_FIELDS, **algo}}}
+
+
+def default_num_threads(world_size: int = 1) -> int:
+    """fallrec-train's torch threads per process: all cores shared by the processes. Env and update alternate,
+    so both use every core (measured, 2 cores, cpu preset: 7.0k samples/s with 2 threads, 5.2k with 1)."""
+    return max(1, (os.cpu_count() or 1) // world_size)
 
 
 def _diff(saved: dict, current: dict, prefix: str = "") -> list[str]:
@@ -452,7 +498,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/latest.pt")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="learner device (env stays on CPU)")
     parser.add_argument("--save-interval", type=int, default=None, help="checkpoint every K iterations")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads per process")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads per process (default: the cores divided by the processes)")
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
+                        help="torch.compile the update's actor and critic (AlgoCfg.torch_compile), default on: ~25%% "
+                             "faster updates; the first run on a machine compiles ~1 min (cached after); eager if it "
+                             "fails")
     return parser
 
 
@@ -495,7 +546,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         device = f"cuda:{distributed.local_rank}"
         torch.cuda.set_device(device)
-    torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // distributed.world_size))
+    preset.algo.torch_compile = args.compile
+    torch.set_num_threads(args.threads or default_num_threads(distributed.world_size))
     torch.set_flush_denormal(True)  # denormal Adam moments / activations are ~100x slower on x86
     distributed.init(device)
     try:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 Range = tuple[float, float]
 
 # Every initial posture an env reset knows (resets.py builds them; ResetCfg.postures picks the fallen ones).
-POSTURES = ("supine", "prone", "left", "right", "arbitrary", "stand")
+POSTURES = ("supine", "prone", "left", "right", "arbitrary", "stand", "crouch")
 
 
 @dataclass
@@ -59,6 +59,11 @@ class CurriculumCfg:
     velocity_curriculum: bool = True  # joint/base velocity limits from loose to safe
     velocity_tighten_step: float = 0.1
     success_threshold: float = 0.6    # success rate of an update window that advances the curricula
+    # Training schedule (curriculum.TrainingSchedule): every aid is gone and every randomization at its full
+    # range by these PPO iterations; None switches that part off (assist: gated decay only; ramp: full at once).
+    assist_zero_iteration: int | None = 3000
+    ramp_full_iteration: int | None = 1500
+    ramp_start_scale: float = 0.25
     window_episodes: int = 256        # finished episodes per curriculum update
 
 
@@ -83,8 +88,12 @@ class RandomizationCfg:
 class ResetCfg:
     # Fallen postures the curriculum samples; "arbitrary" and "stand" are mixed in with fixed fractions.
     postures: tuple[str, ...] = ("supine", "prone", "left", "right")
+    # Standing and crouched starts keep balance data in every batch: a learner fed mostly lying robots lost the
+    # ability to balance (README, "Why PPO dropped standing robots"); crouched starts are the last phase of a
+    # get-up (feet on the ground, knees bent up to a deep squat), the first rung of reversing the task.
     arbitrary_fraction: float = 0.1
-    stand_fraction: float = 0.1
+    stand_fraction: float = 0.15
+    crouch_fraction: float = 0.25
     # Drop-and-settle of the pose bank (initial-condition randomization of Section IV-F).
     joint_offset_rad: Range | None = (-0.2, 0.2)
     joint_scale: Range | None = (0.8, 1.2)
@@ -101,6 +110,14 @@ class TerrainCfg:
 
 
 @dataclass
+class TerminationCfg:
+    # End the episode of a robot that has stood and falls back below `fall_base_height` (training only:
+    # evaluation and the viewer keep every robot in its trial). See FallRecoveryEnv._fell_after_standing.
+    fall_after_stand: bool = True
+    fall_base_height: float = 0.2     # m; evaluation calls a robot fallen below 0.16 m (stage I): we cut earlier
+
+
+@dataclass
 class EnvCfg:
     robot: str = "biped10"
     episode_s: float = 6.0
@@ -108,14 +125,22 @@ class EnvCfg:
     history: int = 15
     nthread: int = 2
     unstable_qvel: float = 500.0      # |qvel| above this (or non-finite) = unstable robot, reset and counted
+    # Fraction of robots that always run the real task (FallRecoveryEnv.probe); training presets use 1/8.
+    probe_fraction: float = 0.0
     action: ActionCfg = field(default_factory=ActionCfg)
     rewards: RewardCfg = field(default_factory=RewardCfg)
     curriculum: CurriculumCfg = field(default_factory=CurriculumCfg)
     randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
     resets: ResetCfg = field(default_factory=ResetCfg)
     terrain: TerrainCfg = field(default_factory=TerrainCfg)
+    termination: TerminationCfg = field(default_factory=TerminationCfg)
 
     def validate(self) -> None:
+        if not 0.0 <= self.probe_fraction < 1.0:
+            raise ValueError(f"probe_fraction must lie in [0, 1), got {self.probe_fraction}")
+        fractions = (self.resets.arbitrary_fraction, self.resets.stand_fraction, self.resets.crouch_fraction)
+        if min(fractions) < 0 or sum(fractions) > 1 + 1e-9:
+            raise ValueError(f"resets: arbitrary/stand/crouch fractions must be >= 0 and sum to <= 1, got {fractions}")
         if self.episode_s <= 0 or self.decimation < 1 or self.history < 1 or self.nthread < 1:
             raise ValueError("episode_s, decimation, history and nthread must be positive")
         if self.action.mode not in ("default_offset", "current_offset"):

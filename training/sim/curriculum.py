@@ -56,11 +56,45 @@ class AssistForceCurriculum:
         if self.fraction < self.cfg.assist_removed_below:
             self.fraction = 0.0
 
-    def force(self, uprightness: np.ndarray, weight: np.ndarray) -> np.ndarray:
-        """(N,) upward force in N."""
-        if self.fraction == 0.0:
+    def force(self, uprightness: np.ndarray, weight: np.ndarray, fraction: float | None = None) -> np.ndarray:
+        """(N,) upward force in N; `fraction` overrides the curriculum's own level (the env's schedule cap)."""
+        fraction = self.fraction if fraction is None else fraction
+        if fraction == 0.0:
             return np.zeros_like(uprightness)
-        return np.where(uprightness > self.cfg.assist_uprightness, self.fraction * weight, 0.0)
+        return np.where(uprightness > self.cfg.assist_uprightness, fraction * weight, 0.0)
+
+
+class TrainingSchedule:
+    """Curricula that end at the real task, driven by the PPO iteration (the trainer calls `set_iteration`):
+    the assist force is capped by a line falling to zero at `assist_zero_iteration`, whatever the success-gated
+    decay did; randomization ranges, slopes and pushes ramp from `ramp_start_scale` of their full width to all of
+    it at `ramp_full_iteration` (Section IV-F's full ranges from then on). The paper's gated decay alone never
+    withdrew the assist here (success never reached its 60 % gate), so training never ended on the real task."""
+
+    def __init__(self, cfg: CurriculumCfg):
+        # None until a trainer drives it: an env used for evaluation, the viewer or tests gets the full
+        # configured ranges and an uncapped assist.
+        self.cfg, self.iteration = cfg, None
+
+    def set_iteration(self, iteration: int) -> None:
+        self.iteration = int(iteration)
+
+    def _progress(self, end: int | None) -> float:
+        return 1.0 if end is None or self.iteration is None else min(1.0, self.iteration / max(end, 1))
+
+    @property
+    def assist_cap(self) -> float:
+        """Largest assist fraction allowed now."""
+        if self.iteration is None or self.cfg.assist_zero_iteration is None:
+            return float("inf")
+        return self.cfg.assist_force_init * (1.0 - self._progress(self.cfg.assist_zero_iteration))
+
+    @property
+    def randomization_scale(self) -> float:
+        if self.iteration is None:
+            return 1.0
+        start = self.cfg.ramp_start_scale
+        return start + (1.0 - start) * self._progress(self.cfg.ramp_full_iteration)
 
 
 class VelocityCurriculum:

@@ -17,8 +17,8 @@ from mujoco import rollout
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from .config import EnvCfg
-from .curriculum import AssistForceCurriculum, PostureCurriculum, SuccessWindow, VelocityCurriculum
+from .config import EnvCfg, TerrainCfg
+from .curriculum import AssistForceCurriculum, PostureCurriculum, SuccessWindow, TrainingSchedule, VelocityCurriculum
 from .latency import ActionDelay, ObservationDelay
 from .randomization import ModelWriter, PhysicalParams, sample_params
 from .resets import POSTURES, PoseBank
@@ -27,6 +27,7 @@ from .robot import load_robot
 from .rotations import quat_rotate, rotate_free_pose
 from .snapshot import SensorLayout, Snapshot, projected_gravity
 
+FLAT_GROUND = TerrainCfg(slope_fraction=0.0)
 PROPRIO_DIM = 36  # joint pos (10), joint vel (10), previous action (10), base angular velocity (3), gravity (3)
 
 
@@ -78,6 +79,7 @@ class FallRecoveryEnv(VecEnv):
         self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long)
         self.posture_id = np.zeros(num_envs, dtype=np.int64)
         self.stage = np.ones(num_envs, dtype=np.int64)
+        self.has_stood = np.zeros(num_envs, dtype=bool)  # reached standing during this episode
         self.next_push_step = np.zeros(num_envs, dtype=np.int64)
         self._term_sums = np.zeros((num_envs, len(REWARD_TERMS)))
         self._prev_dq = np.zeros((num_envs, self.num_actions))
@@ -90,6 +92,7 @@ class FallRecoveryEnv(VecEnv):
         self.success_window = SuccessWindow(c.window_episodes)
         self.assist = AssistForceCurriculum(c)
         self.velocity_curriculum = VelocityCurriculum(c)
+        self.schedule = TrainingSchedule(c)
         self.sigma = AdaptiveSigma(cfg.rewards.sigma_ema_rate, cfg.rewards.sigma_min_fraction,
                                    cfg.rewards.adaptive_sigma)
         self._term_weight = np.array([cfg.rewards.term_weight_overrides.get(t.name, t.weight) for t in REWARD_TERMS])
@@ -101,7 +104,13 @@ class FallRecoveryEnv(VecEnv):
         self.unstable_count = 0
         # posture_id indexes this: the curriculum's postures first, then the remaining ones.
         self.posture_order = cfg.resets.postures + tuple(p for p in POSTURES if p not in cfg.resets.postures)
+        # Starts with no fall to recover from: phi(t) does not pace them (see recovery_time).
+        self._upright_start_ids = np.array([self.posture_order.index(p) for p in ("stand", "crouch")])
         self._stand_posture_id = self.posture_order.index("stand")
+        # The unassisted probe: a fixed slice of robots (the last ones) that always runs the real task - fallen
+        # starts from the pose bank, no assist, flat ground, full randomization, no training pushes - so training
+        # shows the success that evaluation will measure (`Episode/unassisted_success`).
+        self.probe = np.arange(num_envs) >= num_envs - int(round(cfg.probe_fraction * num_envs))
 
         self.reset_envs(np.arange(num_envs))
         self._extras: dict = {}
@@ -131,12 +140,13 @@ class FallRecoveryEnv(VecEnv):
 
         self.episode_length_buf += 1
         time_outs = self.episode_length_buf.numpy() >= self.max_episode_length
-        dones = time_outs | unstable
+        fell = self._fell_after_standing(s) & ~unstable
+        dones = time_outs | unstable | fell
         self._apply_pushes()
         self._extras = {"time_outs": torch.from_numpy(time_outs & ~unstable), "log": self._curriculum_log()}
         if dones.any():
             ids = np.flatnonzero(dones)
-            self._finish_episodes(ids, unstable[ids])
+            self._finish_episodes(ids, unstable[ids], fell[ids])
             self.reset_envs(ids)
         return (self.get_observations(), torch.from_numpy(reward.astype(np.float32)),
                 torch.from_numpy(dones), self._extras)
@@ -155,7 +165,8 @@ class FallRecoveryEnv(VecEnv):
         forces = self.body_force.copy()
         # The assist force pulls the head up (a force on the base body plus the torque of its lever arm), so it
         # also rights a lying torso instead of only floating an upright one.
-        lift = self.assist.force(self.snapshot.uprightness, self.robot_weight)
+        lift = self.assist.force(self.snapshot.uprightness, self.robot_weight, self.assist_fraction)
+        lift[self.probe] = 0.0
         arm = self.snapshot.head_pos - self.snapshot.base_pos
         forces[:, self._base_body, 2] += lift
         forces[:, self._base_body, 3:] += np.cross(arm, np.column_stack([0 * lift, 0 * lift, lift]))
@@ -209,7 +220,7 @@ class FallRecoveryEnv(VecEnv):
         return np.concatenate([
             true_proprio, s.base_height[:, None], quat_rotate(inv, s.base_linvel), s.contacts,
             self.params.privileged(), quat_rotate(inv, self.ground_normal),
-            np.full((self.num_envs, 1), self.assist.fraction),
+            np.where(self.probe, 0.0, self.assist_fraction)[:, None],
             (self.episode_length_buf.numpy() * self.step_dt)[:, None], np.eye(3)[self.stage - 1],
         ], axis=1)
 
@@ -248,20 +259,26 @@ class FallRecoveryEnv(VecEnv):
 
     @property
     def recovery_time(self) -> np.ndarray:
-        """phi(t)'s t: time since the recovery began. A robot that starts standing has no recovery to pace, so its
-        t is 0 and phi = 1 (eq. 11's t <= 0 branch); otherwise its stability reward would be negative for 2 s
-        and it would be paid to crouch below stage III first."""
-        return np.where(self.posture_id == self._stand_posture_id, 0.0, self.episode_time)
+        """phi(t)'s t: time since the recovery began. A robot that starts standing or crouched on its feet has no
+        fall to recover from, so its t is 0 and phi = 1 (eq. 11's t <= 0 branch); otherwise its stability reward
+        would be negative for 2 s and it would be paid to stay below stage III first (measured on crouched
+        starts: returns below zero, 8 % standing)."""
+        return np.where(np.isin(self.posture_id, self._upright_start_ids), 0.0, self.episode_time)
+
+    @property
+    def assist_fraction(self) -> float:
+        """Assist force now (fraction of body weight): the success-gated level, capped by the training schedule."""
+        return min(self.assist.fraction, self.schedule.assist_cap)
 
     def _apply_pushes(self) -> None:
         r = self.cfg.randomization
         if not r.enabled or r.push_mps is None:
             return
-        due = self.episode_length_buf.numpy() >= self.next_push_step
+        due = (self.episode_length_buf.numpy() >= self.next_push_step) & ~self.probe
         if due.any():
             ids = np.flatnonzero(due)
             angle = self.rng.uniform(-np.pi, np.pi, len(ids))
-            speed = self.rng.uniform(0, r.push_mps, len(ids))
+            speed = self.rng.uniform(0, r.push_mps * self.schedule.randomization_scale, len(ids))
             self.push(ids, np.column_stack([np.cos(angle), np.sin(angle)]) * speed[:, None])
             self.next_push_step[ids] += self._push_interval_steps(len(ids))
 
@@ -275,13 +292,26 @@ class FallRecoveryEnv(VecEnv):
         s = s or self.snapshot
         return (s.base_height >= self.robot.stand_base_height) & (s.uprightness >= self.robot.stand_uprightness)
 
-    def _finish_episodes(self, ids: np.ndarray, unstable: np.ndarray) -> None:
+    def _fell_after_standing(self, s: Snapshot) -> np.ndarray:
+        """Robots that stood during this episode and are back below the fall height: a failed trial (the paper's
+        success means standing *without subsequently falling*), so the episode ends there, terminal (no
+        bootstrap). Why: left to lie out a 6 s episode, fallen robots fill the batch with samples in which no
+        action matters, and PPO drifts a standing policy to the ground (README, "Why PPO dropped standing
+        robots")."""
+        self.has_stood |= self.standing(s)
+        t = self.cfg.termination
+        if not t.fall_after_stand:
+            return np.zeros(self.num_envs, dtype=bool)
+        return self.has_stood & (s.base_height < t.fall_base_height)
+
+    def _finish_episodes(self, ids: np.ndarray, unstable: np.ndarray, fell: np.ndarray) -> None:
         s = self.snapshot
         success = self.standing()[ids] & ~unstable
-        fallen = np.flatnonzero(self.posture_id[ids] < len(self.cfg.resets.postures))
+        probe = self.probe[ids]
+        fallen = np.flatnonzero((self.posture_id[ids] < len(self.cfg.resets.postures)) & ~probe)
         if len(fallen):
             self.posture_curriculum.update(self.posture_id[ids][fallen], s.base_height[ids][fallen])
-        rate = self.success_window.add(success)
+        rate = self.success_window.add(success[~probe])  # the probe must not move the curricula
         if rate is not None and rate > self.cfg.curriculum.success_threshold:
             self.assist.advance()
             self.velocity_curriculum.advance()
@@ -289,14 +319,18 @@ class FallRecoveryEnv(VecEnv):
         seconds = np.maximum(self.episode_length_buf.numpy()[ids] * self.step_dt, self.step_dt)
         for k, term in enumerate(REWARD_TERMS):
             log[f"Episode_Reward/{term.name}"] = torch.from_numpy(self._term_sums[ids, k] / seconds)
-        log["Episode/success"] = torch.from_numpy(success.astype(np.float32))
+        log["Episode/success"] = torch.from_numpy(success[~probe].astype(np.float32))
+        if probe.any():
+            log["Episode/unassisted_success"] = torch.from_numpy(success[probe].astype(np.float32))
         log["Episode/final_base_height"] = torch.from_numpy(s.base_height[ids])
         log["Episode/unstable"] = torch.from_numpy(unstable.astype(np.float32))
+        log["Episode/fell_after_standing"] = torch.from_numpy(fell.astype(np.float32))
         self._extras["success"] = success
 
     def _curriculum_log(self) -> dict:
         log = {
-            "Curriculum/assist_force_fraction": self.assist.fraction,
+            "Curriculum/assist_force_fraction": self.assist_fraction,
+            "Curriculum/randomization_scale": self.schedule.randomization_scale,
             "Curriculum/velocity_level": self.velocity_curriculum.level,
             "Curriculum/window_success_rate": self.success_window.last_rate,
             "Env/unstable_resets_total": float(self.unstable_count),
@@ -310,19 +344,29 @@ class FallRecoveryEnv(VecEnv):
     def _sample_postures(self, n: int) -> np.ndarray:
         r = self.cfg.resets
         fallen = self.rng.choice(len(r.postures), n, p=self.posture_curriculum.probabilities())
-        u = self.rng.random(n)
-        names = np.array(r.postures + ("arbitrary", "stand"))
-        choice = np.where(u < r.arbitrary_fraction, len(r.postures),
-                          np.where(u < r.arbitrary_fraction + r.stand_fraction, len(r.postures) + 1, fallen))
-        return names[choice]
+        # One uniform draw splits into [arbitrary | stand | crouch | fallen (by the curriculum)].
+        extra = ("arbitrary", "stand", "crouch")
+        edges = np.cumsum([r.arbitrary_fraction, r.stand_fraction, r.crouch_fraction])
+        slot = np.searchsorted(edges, self.rng.random(n), side="right")
+        names = np.array(r.postures + extra)
+        return names[np.where(slot < len(extra), len(r.postures) + slot, fallen)]
 
     def reset_envs(self, ids: np.ndarray, posture: str | None = None) -> None:
         """New episode for robots `ids`: new randomization, terrain and a start pose from the pose bank."""
         ids = np.asarray(ids, dtype=np.int64)
         if posture is not None and posture not in POSTURES:
             raise ValueError(f"unknown posture {posture!r}; known: {', '.join(POSTURES)}")
-        names = np.full(len(ids), posture) if posture else self._sample_postures(len(ids))
-        sample_params(self.params, ids, self.cfg.randomization, self.cfg.terrain, self.rng, self.substep_dt)
+        probe = self.probe[ids]
+        if posture:
+            names = np.full(len(ids), posture)
+        else:
+            names = self._sample_postures(len(ids))
+            names[probe] = self.rng.choice(self.cfg.resets.postures, int(probe.sum()))
+        friction = float(self.model.geom_friction[0, 0])
+        r, dt = self.cfg.randomization, self.substep_dt
+        sample_params(self.params, ids[~probe], r, self.cfg.terrain, self.rng, dt,
+                      self.schedule.randomization_scale, friction)
+        sample_params(self.params, ids[probe], r, FLAT_GROUND, self.rng, dt, 1.0, friction)
         self.ground_normal[ids] = self.params.ground_normal(ids)
         for i in ids:
             self._writer.write(self.models[i], self.params, int(i))
@@ -356,6 +400,7 @@ class FallRecoveryEnv(VecEnv):
         self.body_force[ids] = 0.0
         self.snapshot = s
         self.stage = stage_of(s.base_height, self.robot)
+        self.has_stood[ids] = False
 
     def _sensors_at_rest(self, ids: np.ndarray) -> np.ndarray:
         """Sensor readings of robots `ids` at their current state (MuJoCo forward, once per reset)."""
@@ -435,6 +480,36 @@ class FallRecoveryEnv(VecEnv):
         self.ground_normal[ids] = self.params.ground_normal(ids)
         for i in ids:
             self._writer.write(self.models[i], self.params, int(i))
+
+    # ----------------------------------------------------------------------------------- checkpointing
+
+    def state_dict(self) -> dict:
+        """Everything a resumed training run needs to continue the same curricula and random stream: the
+        generator, the curricula, the adaptive sigma, the schedule's iteration and the unstable counter. The
+        robots themselves restart their episodes on resume (at most one episode per robot is lost)."""
+        w = self.success_window
+        return {
+            "rng": self.rng.bit_generator.state,
+            "posture_mean_height": self.posture_curriculum.mean_height.copy(),
+            "success_window": {"count": w.count, "successes": w.successes, "last_rate": w.last_rate},
+            "assist_fraction": self.assist.fraction,
+            "velocity_level": self.velocity_curriculum.level,
+            "sigma": self.sigma.state_dict(),
+            "schedule_iteration": self.schedule.iteration,
+            "unstable_count": self.unstable_count,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]
+        self.posture_curriculum.mean_height[:] = state["posture_mean_height"]
+        w = state["success_window"]
+        self.success_window.count, self.success_window.successes = w["count"], w["successes"]
+        self.success_window.last_rate = w["last_rate"]
+        self.assist.fraction = state["assist_fraction"]
+        self.velocity_curriculum.level = state["velocity_level"]
+        self.sigma.load_state_dict(state["sigma"])
+        self.schedule.iteration = state["schedule_iteration"]
+        self.unstable_count = state["unstable_count"]
 
     def close(self) -> None:
         self._rollout.close()

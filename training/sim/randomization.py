@@ -57,14 +57,19 @@ PARAM_NAMES = tuple(f.name for f in fields(PhysicalParams))
 
 
 def sample_params(params: PhysicalParams, ids: np.ndarray, cfg: RandomizationCfg, terrain: TerrainCfg,
-                  rng: np.random.Generator, substep_dt: float) -> None:
-    """Draw new randomized values for robots `ids` in place (switched-off entries stay nominal)."""
+                  rng: np.random.Generator, substep_dt: float, scale: float = 1.0,
+                  nominal_friction: float = 1.0) -> None:
+    """Draw new randomized values for robots `ids` in place (switched-off entries stay nominal; friction stays
+    as it is). `scale` in [0, 1] shrinks every range towards its nominal value and the slope range towards its
+    low end (the training schedule's ramp); 1 is the configured, paper-wide range."""
     n = len(ids)
 
-    def draw(rng_range, default, shape=()):
+    def draw(rng_range, default, shape=(), center=None):
         if not cfg.enabled or rng_range is None:
-            return np.full((n, *shape), default, dtype=np.float64)
-        return rng.uniform(rng_range[0], rng_range[1], (n, *shape))
+            return np.broadcast_to(np.asarray(default, dtype=np.float64), (n, *shape)).copy()
+        center = default if center is None else center
+        lo, hi = (center + scale * (bound - center) for bound in rng_range)
+        return rng.uniform(lo, hi, (n, *shape))
 
     params.base_mass_delta[ids] = draw(cfg.base_mass_delta_kg, 0.0)
     params.link_mass_scale[ids] = draw(cfg.link_mass_scale, 1.0)
@@ -72,12 +77,14 @@ def sample_params(params: PhysicalParams, ids: np.ndarray, cfg: RandomizationCfg
     params.motor_strength[ids] = draw(cfg.motor_strength, 1.0)
     params.kp_scale[ids] = draw(cfg.kp_scale, 1.0)
     params.kd_scale[ids] = draw(cfg.kd_scale, 1.0)
-    params.friction[ids] = draw(cfg.friction, params.friction[ids])
+    params.friction[ids] = draw(cfg.friction, params.friction[ids], center=nominal_friction)
     params.restitution[ids] = draw(cfg.restitution, 0.0)
     params.action_latency[ids] = np.rint(draw(cfg.action_latency_s, 0.0) / substep_dt).astype(np.int64)
     params.obs_latency[ids] = np.rint(draw(cfg.obs_latency_s, 0.0) / substep_dt).astype(np.int64)
     on_slope = rng.random(n) < terrain.slope_fraction
-    params.slope[ids] = np.where(on_slope, np.deg2rad(rng.uniform(*terrain.slope_deg, n)), 0.0)
+    slope_lo, slope_hi = terrain.slope_deg
+    slope_deg = rng.uniform(slope_lo, slope_lo + scale * (slope_hi - slope_lo), n)
+    params.slope[ids] = np.where(on_slope, np.deg2rad(slope_deg), 0.0)
     params.heading[ids] = rng.uniform(-np.pi, np.pi, n)
 
 

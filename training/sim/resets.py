@@ -1,4 +1,4 @@
-"""Initial states: the four fallen postures, `arbitrary` and `stand`, and the pose bank.
+"""Initial states: the four fallen postures, `arbitrary`, `stand`, `crouch` and the pose bank.
 
 Fallen starts come from a randomized drop-and-settle (posture orientation with noise, random heading, joint
 offsets and scaling, a limp settle). Settling is the expensive part, so settled poses are precomputed once
@@ -31,7 +31,10 @@ _POSTURE_ROTATION = {
     "left": ((1.0, 0.0, 0.0), -np.pi / 2),
     "right": ((1.0, 0.0, 0.0), np.pi / 2),
 }
-_BANK_VERSION = 2
+# Deep squat that `crouch` starts interpolate towards from the default pose (feet stay parallel to the torso:
+# hip + knee + ankle pitch = 0, as in the default pose).
+_SQUAT = {"hip_pitch": -1.2, "knee": 2.1, "ankle_pitch": -0.9}
+_BANK_VERSION = 3
 
 
 def cache_dir() -> Path:
@@ -80,9 +83,34 @@ def _drop_poses(posture: str, n: int, robot: RobotDescription, model: mujoco.MjM
     return qpos
 
 
-def settle(model: mujoco.MjModel, qpos: np.ndarray, seconds: float, nthread: int) -> np.ndarray:
-    """Let limp robots fall and come to rest; returns settled (n, nq) with base xy moved back to 0."""
-    limp = limp_model(model)
+def _crouch_poses(n: int, robot: RobotDescription, model: mujoco.MjModel, cfg: ResetCfg,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Upright (n, nq) poses with the legs bent a random 20-70 % of the way to a deep squat (deeper ones tip
+    over backwards under a PD hold), soles 2 mm above the ground; settled with the PD holding the joints."""
+    squat = robot.default_pose.copy()
+    for i, name in enumerate(robot.joint_names):
+        for part, angle in _SQUAT.items():
+            if name.endswith(part):
+                squat[i] = angle
+    depth = rng.uniform(0.2, 0.7, (n, 1))
+    qpos = np.tile(standing_qpos(robot, model), (n, 1))
+    qpos[:, 7:] = robot.default_pose + depth * (squat - robot.default_pose)
+    if cfg.base_yaw:
+        qpos[:, 3:7] = quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(-np.pi, np.pi, n))
+    data = mujoco.MjData(model)
+    soles = [model.site(f"{side}_foot").id for side in ("left", "right")]
+    for q in qpos:  # once per bank build
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        q[2] += 0.002 - data.site_xpos[soles, 2].min()
+    return qpos
+
+
+def settle(model: mujoco.MjModel, qpos: np.ndarray, seconds: float, nthread: int,
+           hold: np.ndarray | None = None) -> np.ndarray:
+    """Let robots fall and come to rest, limp or (`hold`: (n, nu) PD targets) held; returns settled (n, nq)
+    with base xy moved back to 0."""
+    limp = limp_model(model) if hold is None else model
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     nstate = mujoco.mj_stateSize(limp, spec)
     data = mujoco.MjData(limp)
@@ -96,7 +124,8 @@ def settle(model: mujoco.MjModel, qpos: np.ndarray, seconds: float, nthread: int
     datas = [mujoco.MjData(limp) for _ in range(nthread)]
     with rollout.Rollout(nthread=nthread) as r:
         for _ in range(nsteps // chunk):
-            r.rollout([limp] * len(qpos), datas, state, None, nstep=chunk, state=out, skip_checks=True)
+            control = None if hold is None else np.repeat(hold[:, None], chunk, axis=1)
+            r.rollout([limp] * len(qpos), datas, state, control, nstep=chunk, state=out, skip_checks=True)
             state = out[:, -1].copy()
     settled = state[:, 1:1 + limp.nq].copy()  # full-physics state: [time, qpos, qvel, ...]
     settled[:, :2] = 0.0
@@ -139,6 +168,8 @@ class PoseBank:
         settled = settle(model, drops, cfg.settle_s, nthread)
         poses = {p: settled[i * n:(i + 1) * n] for i, p in enumerate(fallen)}
         poses["stand"] = standing_qpos(robot, model)[None]
+        crouch = _crouch_poses(n, robot, model, cfg, rng)
+        poses["crouch"] = settle(model, crouch, cfg.settle_s, nthread, hold=crouch[:, 7:])
         return cls(poses)
 
     def sample(self, posture: str, rng: np.random.Generator) -> np.ndarray:

@@ -1,0 +1,252 @@
+"""Issue 9: the single-pass L2C2 update equals the two-pass one, its subset variant is unbiased, the compile
+fallback, and `fallrec-bench-train` (collection-only vs end-to-end samples/s) on tiny sizes."""
+
+from __future__ import annotations
+
+import re
+import sys
+from functools import partial
+
+import pytest
+import torch
+from fake_env import fake_env_factory
+from rsl_rl.storage import RolloutStorage
+from tensordict import TensorDict
+
+from fallrec.training.rl import aux_losses as aux
+from fallrec.training.rl import bench_train
+from fallrec.training.rl.ppo import ModelInputs, MoEPPO
+from fallrec.training.rl.presets import get_preset
+from fallrec.training.rl.train import Trainer, _with_added_fields, preset_identity
+
+
+def filled_ppo(num_envs: int = 32, steps: int = 8, mini_batches: int = 2, **algo) -> MoEPPO:
+    """The cpu preset's networks after a rollout of random observations (consecutive states differ, some episodes
+    end), with a non-trivial observation normalizer, uprightness spread over the std-scaling range, O(1) actions
+    (the experts' output layer is initialised at 1/100) and parameters moved after the rollout (KL > 0)."""
+    torch.manual_seed(0)
+    preset = get_preset("cpu")
+    preset.algo.num_steps_per_env, preset.algo.num_mini_batches = steps, mini_batches
+    for key, value in {"l2c2_fraction": 1.0, **algo}.items():
+        setattr(preset.algo, key, value)
+
+    def observation() -> TensorDict:
+        policy = torch.randn(num_envs, 540)
+        policy[:, -1] = -torch.empty(num_envs).uniform_(0.3, 1.0)  # -g_z across UprightScaledGaussian's ramp
+        return TensorDict({"policy": policy, "critic": torch.randn(num_envs, 63),
+                           "height": torch.rand(num_envs, 1)}, [num_envs])
+
+    alg = MoEPPO.build(observation(), num_envs, 10, preset.policy, preset.algo, preset.critic_hidden)
+    alg.train_mode()
+    shifted = observation().apply(lambda x: 3.0 * x + 1.0)
+    alg.actor.update_normalization(shifted)
+    alg.critic.update_normalization(shifted)
+    with torch.no_grad():
+        alg.actor.mlp.experts.weights[-1].mul_(100.0)
+    with torch.inference_mode():
+        for _ in range(steps):
+            alg.act(observation())
+            alg.process_env_step(observation(), torch.randn(num_envs), torch.rand(num_envs) < 0.1, {})
+        alg.compute_returns(observation())
+    with torch.no_grad():
+        for p in alg.actor.parameters():
+            p.mul_(1.0 + 0.05 * torch.randn_like(p))
+    return alg
+
+
+def reference_losses(alg: MoEPPO, batch, obs: TensorDict, next_obs: TensorDict, valid, u) -> tuple:
+    """MoEPPO._losses before issue 9: actor and critic on the raw observations through their normalizers, L2C2 as
+    a second full actor and critic forward on s_hat interpolated between the raw observations."""
+    cfg, terms = alg.cfg, {}
+    alg.actor(obs, stochastic_output=True)
+    head = alg.actor.last_output
+    log_prob = alg.actor.get_output_log_prob(batch.actions)
+    values = alg.critic(obs).float()
+    terms["kl"] = torch.tensor(alg._adapt_learning_rate(batch, alg.actor.output_distribution_params))
+    terms["surrogate"], terms["value"] = alg._ppo_loss(batch, values, log_prob)
+    terms["entropy"] = alg.actor.output_entropy.mean()
+    loss = terms["surrogate"] + alg.value_loss_coef * terms["value"] - alg.entropy_coef * terms["entropy"]
+    terms["balance"] = aux.balance_loss(head.gate_weights)
+    terms["diversity"] = aux.diversity_loss(head.gate_weights)
+    loss = loss + cfg.lambda_balance * terms["balance"] + cfg.lambda_div * terms["diversity"]
+    s_hat = obs.apply(partial(aux.interpolate_states, u=u), next_obs)
+    mean_hat = alg.actor(s_hat)
+    terms["l2c2_policy"] = aux.masked_l2c2(head.actions, mean_hat, valid)
+    terms["l2c2_value"] = aux.masked_l2c2(values, alg.critic(s_hat), valid)
+    loss = loss + cfg.lambda_pi * terms["l2c2_policy"] + cfg.lambda_v * terms["l2c2_value"]
+    terms["height_mse"] = (head.height - obs["height"].reshape(-1).float()).square().mean()
+    return loss + terms["height_mse"], terms
+
+
+def loss_and_grads(alg: MoEPPO, fn) -> tuple[torch.Tensor, dict, list[torch.Tensor]]:
+    lr = alg.learning_rate  # the adaptive-KL rule inside the loss moves it; every call starts from the same one
+    params = [*alg.actor.parameters(), *alg.critic.parameters()]
+    for p in params:
+        p.grad = None
+    loss, terms = fn()[:2]
+    loss.backward()
+    alg.learning_rate = lr
+    return loss.detach(), {k: v.detach() for k, v in terms.items()}, [
+        p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in params
+    ]
+
+
+def test_single_pass_l2c2_equals_the_two_pass_update_on_a_fixed_batch():
+    alg = filled_ppo()
+    batch, inputs = next(alg._mini_batches())
+    b = inputs.actor.shape[0]
+    assert inputs.next_actor.shape[0] == b  # l2c2_fraction 1: every row
+    obs = alg.storage.observations.flatten(0, 1)
+    u = torch.rand(b)
+    new_loss, new_terms, new_grads = loss_and_grads(alg, lambda: alg._losses(batch, inputs, u=u))
+    ref_loss, ref_terms, ref_grads = loss_and_grads(
+        alg, lambda: reference_losses(alg, batch, obs[inputs.rows], obs[inputs.next_rows], inputs.next_valid, u))
+    assert new_terms.keys() == ref_terms.keys()
+    assert 0 < int(inputs.next_valid.sum()) < b
+    assert float(ref_terms["l2c2_policy"]) > 1e-4 and float(ref_terms["kl"]) > 1e-4  # nothing trivially zero
+    assert abs(float(new_loss) - float(ref_loss)) < 1e-5
+    for key in ref_terms:
+        assert abs(float(new_terms[key]) - float(ref_terms[key])) < 1e-5, key
+        assert float(new_terms[key]) == pytest.approx(float(ref_terms[key]), rel=1e-5, abs=1e-7), key
+    for new, ref in zip(new_grads, ref_grads, strict=True):
+        torch.testing.assert_close(new, ref, rtol=1e-4, atol=1e-6)
+
+
+def _reordered(batch, inputs: ModelInputs, full_next: tuple, perm: torch.Tensor, m: int):
+    """The same mini-batch with its rows in order `perm`, L2C2 on the first m of them."""
+    take = lambda t: t[perm] if t is not None else None  # noqa: E731
+    new_batch = RolloutStorage.Batch(
+        actions=take(batch.actions), values=take(batch.values), advantages=take(batch.advantages),
+        returns=take(batch.returns), old_actions_log_prob=take(batch.old_actions_log_prob),
+        old_distribution_params=tuple(take(p) for p in batch.old_distribution_params))
+    new_inputs = ModelInputs(
+        rows=take(inputs.rows), actor=take(inputs.actor), critic=take(inputs.critic), upright=take(inputs.upright),
+        height=take(inputs.height), next_rows=take(inputs.next_rows), next_valid=take(inputs.next_valid),
+        next_actor=full_next[0][perm][:m], next_critic=full_next[1][perm][:m])
+    return new_batch, new_inputs
+
+
+def test_l2c2_on_a_subset_is_the_full_batch_l2c2_in_expectation():
+    """Over the two halves of a mini-batch (each a possible random subset at fraction 0.5), the subset estimates of
+    loss, L2C2 terms and gradient average to the full-batch ones exactly, so a uniformly random subset is unbiased."""
+    alg = filled_ppo()
+    batch, inputs = next(alg._mini_batches())
+    b = inputs.actor.shape[0]
+    m = b // 2
+    u = torch.rand(b)
+    full_next = (inputs.next_actor, inputs.next_critic)
+    full = loss_and_grads(alg, lambda: alg._losses(batch, inputs, u=u))
+    halves = []
+    for perm in (torch.arange(b), torch.arange(b).roll(m)):
+        sub_batch, sub_inputs = _reordered(batch, inputs, full_next, perm, m)
+        halves.append(loss_and_grads(alg, lambda sb=sub_batch, si=sub_inputs, p=perm: alg._losses(sb, si, u=u[p][:m])))
+    for key in ("l2c2_policy", "l2c2_value"):
+        assert float(halves[0][1][key]) != pytest.approx(float(full[1][key]), rel=1e-3)  # each half alone differs
+        mean = (float(halves[0][1][key]) + float(halves[1][1][key])) / 2
+        assert mean == pytest.approx(float(full[1][key]), rel=1e-5, abs=1e-7), key
+    assert (float(halves[0][0]) + float(halves[1][0])) / 2 == pytest.approx(float(full[0]), rel=1e-5)
+    for g_full, g_a, g_b in zip(full[2], halves[0][2], halves[1][2], strict=True):
+        torch.testing.assert_close((g_a + g_b) / 2, g_full, rtol=1e-4, atol=1e-6)
+
+
+def test_l2c2_fraction_takes_the_first_rows_and_their_next_states():
+    alg = filled_ppo(l2c2_fraction=0.25)
+    obs = alg.storage.observations.flatten(0, 1)
+    with torch.no_grad():
+        actor_in, critic_in = alg.actor.get_latent(obs), alg.critic.get_latent(obs)
+    count = 0
+    for _, inputs in alg._mini_batches():
+        b = inputs.rows.shape[0]
+        assert inputs.next_actor.shape[0] == inputs.next_critic.shape[0] == round(0.25 * b)
+        m = inputs.next_actor.shape[0]
+        assert torch.equal(inputs.actor, actor_in[inputs.rows]) and torch.equal(inputs.critic, critic_in[inputs.rows])
+        assert torch.equal(inputs.next_actor, actor_in[inputs.next_rows[:m]])
+        assert torch.equal(inputs.next_critic, critic_in[inputs.next_rows[:m]])
+        assert torch.equal(inputs.upright, -obs["policy"][inputs.rows, -1])
+        count += 1
+    assert count == alg.num_learning_epochs * alg.num_mini_batches
+    losses = alg.update()
+    assert losses["l2c2_policy"] > 0 and losses["l2c2_value"] > 0
+    with pytest.raises(ValueError, match="l2c2_fraction"):
+        filled_ppo(num_envs=4, steps=2, l2c2_fraction=0.0)
+
+
+def test_a_failing_compile_falls_back_to_the_eager_update(monkeypatch):
+    def broken_compile(fn, *args, **kwargs):
+        def run(*a, **k):
+            raise RuntimeError("no C++ compiler")
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    alg = filled_ppo(num_envs=8, steps=4, torch_compile=True)
+    with pytest.warns(UserWarning, match="torch.compile failed"):
+        losses = alg.update()
+    assert alg._head_fn == alg.actor.mlp.forward_all and losses["l2c2_policy"] > 0
+
+
+def test_speed_knobs_are_not_part_of_a_runs_identity_and_older_configs_read_as_full_l2c2():
+    preset = get_preset("cpu")
+    identity = preset_identity(preset)
+    assert "torch_compile" not in identity["algo"] and "l2c2_fraction" in identity["algo"]
+    old = {"preset": {"algo": {k: v for k, v in identity["algo"].items() if k != "l2c2_fraction"}}}
+    assert _with_added_fields(old)["preset"]["algo"]["l2c2_fraction"] == 1.0
+    assert get_preset("paper").algo.l2c2_fraction == 1.0 and get_preset("cpu").algo.l2c2_fraction == 0.25
+
+
+def test_fallrec_train_compiles_by_default_and_can_opt_out():
+    from fallrec.training.rl.train import build_parser
+
+    assert build_parser().parse_args(["--out", "x"]).compile is True
+    assert build_parser().parse_args(["--out", "x", "--no-compile"]).compile is False
+    assert get_preset("cpu").algo.torch_compile is False  # the library default: Trainer users opt in
+
+
+# ---------------------------------------------------------------------------------------------- the benchmark
+
+
+def _check_consistent(r: dict) -> None:
+    samples = r["samples_per_iteration"]
+    assert samples == r["num_envs"] * r["steps_per_env"]
+    assert r["collect_only_samples_per_s"] == pytest.approx(samples / r["collect_only_s"])
+    assert r["e2e_iteration_s"] == pytest.approx(r["e2e_collect_s"] + r["e2e_learn_s"])
+    assert r["e2e_samples_per_s"] == pytest.approx(samples / r["e2e_iteration_s"])
+    assert r["ratio"] == pytest.approx(r["e2e_samples_per_s"] / r["collect_only_samples_per_s"])
+    assert r["learn_fraction"] == pytest.approx(r["e2e_learn_s"] / r["e2e_iteration_s"])
+    assert r["cpu_ratio"] == pytest.approx(r["collect_only_cpu_s"] / (r["e2e_collect_cpu_s"] + r["e2e_learn_cpu_s"]))
+    assert len(r["per_round"]) == len(r["per_round_cpu"]) == r["rounds"]
+    assert r["collect_only_s"] == pytest.approx(sum(t[0] for t in r["per_round"]) / r["rounds"])
+    assert r["ratio"] > 0 and 0 < r["learn_fraction"] < 1  # tiny sizes: ms timings, no bounds beyond that
+
+
+def test_measure_on_the_fake_env_returns_consistent_fields():
+    preset = get_preset("cpu")
+    preset.policy.expert_hidden, preset.critic_hidden = (16, 16, 16), (16,)
+    preset.algo.num_steps_per_env = 4
+    r = bench_train.measure(preset, num_envs=8, rounds=2, warmup=1, env_factory=fake_env_factory)
+    _check_consistent(r)
+    assert r["num_envs"] == 8 and r["steps_per_env"] == 4 and r["rounds"] == 2
+
+
+def test_cli_on_the_real_env_prints_one_consistent_report(capsys):
+    code = bench_train.main(["--num-envs", "4", "--rounds", "1", "--warmup", "1", "--threads", "1", "--no-compile",
+                             "--set", "algo.num_steps_per_env=2", "--json"])
+    assert code == 0
+    out = capsys.readouterr().out
+    for label in ("collection only", "end to end", "ratio e2e/collect", "learn / collect"):
+        assert label in out, out
+    import json
+
+    r = json.loads(out[out.index("{"):])
+    _check_consistent(r)
+    assert r["preset"] == "cpu" and r["num_envs"] == 4 and r["steps_per_env"] == 2
+    printed = float(re.search(r"ratio e2e/collect\s*:\s*([0-9.]+)", out).group(1))
+    assert printed == pytest.approx(r["ratio"], abs=5e-3)
+
+
+def test_bench_train_is_registered_as_a_console_script():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parent.parent / "pyproject.toml").read_text()
+    assert 'fallrec-bench-train = "fallrec.training.rl.bench_train:main"' in text
+    assert sys.modules["fallrec.training.rl.bench_train"].main is bench_train.main
+    assert Trainer is bench_train.Trainer  # the benchmark drives fallrec-train's own Trainer
