@@ -249,3 +249,14 @@ def test_push_accounting_on_a_scripted_robot():
     assert ps.first_push.tolist() == [50]  # pushed after step 49: the success window is [0, 50)
     assert ps.applied.tolist() == [2]  # pushes at t = 49 and t = 249 (window 200 steps)
     assert ps.recovered.tolist() == [1] and ps.knocked_down.tolist() == [2]
+
+
+def test_figures_share_one_plotly_js_beside_them(tmp_path):
+    from fallrec.training.eval.report import write_figure
+
+    write_figure(tmp_path / "a.html", "<p>a</p>")
+    js = tmp_path / "plotly.min.js"
+    first = js.stat().st_mtime_ns
+    write_figure(tmp_path / "b.html", "<p>b</p>")
+    assert js.stat().st_mtime_ns == first and js.stat().st_size > 1_000_000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.html", "b.html", "plotly.min.js"]

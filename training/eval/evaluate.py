@@ -20,7 +20,7 @@ from pathlib import Path
 from fallrec.training.sim.robot import SHIPPED_POLICY
 
 from .config import EVAL_POSTURES, EvalCfg, EvalError, Range
-from .report import build_report, figure_html, markdown
+from .report import build_report, figure_html, markdown, write_figure
 
 
 def parse_range(text: str, name: str, low: float | None = None, high: float | None = None) -> Range:
@@ -156,7 +156,7 @@ def run(argv: list[str] | None = None) -> dict:
     if args.report:
         args.report.write_text(markdown(report))
     if args.figure:
-        args.figure.write_text(figure_html(report))
+        write_figure(args.figure, figure_html(report))
     print(markdown(report))
     return report
 

@@ -260,10 +260,25 @@ def success_figure(report: dict):
 def figure_html(report: dict) -> str:
     figs = [success_figure(report)] + [expert_usage_figure(c) for c in report["checkpoints"]
                                        if c["expert_usage"] is not None]
-    # plotly.js inline once, so the file opens offline.
-    divs = [f.to_html(full_html=False, include_plotlyjs=(i == 0)) for i, f in enumerate(figs)]
+    # plotly.js from a plotly.min.js beside the page (write_figure puts it there): one 4.7 MB copy per folder of
+    # reports instead of one per report, and the page still opens offline.
+    divs = [f.to_html(full_html=False, include_plotlyjs="directory" if i == 0 else False)
+            for i, f in enumerate(figs)]
     if len(figs) == 1:
         divs.append("<p>No checkpoint here has an MoE gate, so there is no expert-usage panel.</p>")
     title = html.escape(", ".join(c["name"] for c in report["checkpoints"]))
     return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>fallrec-eval: {title}</title></head>"
             f"<body style='font-family:sans-serif'>{''.join(divs)}</body></html>\n")
+
+
+def write_figure(path, page: str) -> None:
+    """Write an HTML page of `figure_html` and, once per folder, the plotly.min.js it loads."""
+    from pathlib import Path
+
+    from plotly.offline import get_plotlyjs
+
+    path = Path(path)
+    path.write_text(page)
+    js = path.parent / "plotly.min.js"
+    if not js.exists():
+        js.write_text(get_plotlyjs())

@@ -106,7 +106,6 @@ class FallRecoveryEnv(VecEnv):
         self.posture_order = cfg.resets.postures + tuple(p for p in POSTURES if p not in cfg.resets.postures)
         # Starts with no fall to recover from: phi(t) does not pace them (see recovery_time).
         self._upright_start_ids = np.array([self.posture_order.index(p) for p in ("stand", "crouch")])
-        self._stand_posture_id = self.posture_order.index("stand")
         # The unassisted probe: a fixed slice of robots (the last ones) that always runs the real task - fallen
         # starts from the pose bank, no assist, flat ground, full randomization, no training pushes - so training
         # shows the success that evaluation will measure (`Episode/unassisted_success`).
