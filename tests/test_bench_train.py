@@ -190,7 +190,8 @@ def test_speed_knobs_are_not_part_of_a_runs_identity_and_older_configs_read_as_f
     assert "torch_compile" not in identity["algo"] and "l2c2_fraction" in identity["algo"]
     old = {"preset": {"algo": {k: v for k, v in identity["algo"].items() if k != "l2c2_fraction"}}}
     assert _with_added_fields(old)["preset"]["algo"]["l2c2_fraction"] == 1.0
-    assert get_preset("paper").algo.l2c2_fraction == 1.0 and get_preset("cpu").algo.l2c2_fraction == 0.25
+    # both presets keep eq. 13 on the whole mini-batch (a quarter learned less in the one comparison we ran)
+    assert get_preset("paper").algo.l2c2_fraction == 1.0 and get_preset("cpu").algo.l2c2_fraction == 1.0
 
 
 def test_fallrec_train_compiles_by_default_and_can_opt_out():

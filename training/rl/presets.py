@@ -74,7 +74,8 @@ def _cpu() -> Preset:
     # forward + backward) the 128-64-32 experts cost ~7 MFLOP and ran at 0.6k samples/s end to end; the
     # 541 -> 6 x width first expert layer dominates, so width 64 and 2 epochs cut the update ~4x. L2C2 stays on
     # the whole mini-batch: a quarter (AlgoCfg.l2c2_fraction = 0.25, the same loss in expectation) cut the update
-    # ~35 %, but on the assisted-rising probe (seed 0) it learned less: success 86 % vs 47 % after 70 iterations.
+    # ~35 %, but on the assisted-rising probe (seed 0) it learned less: success 86 % vs 47 % after 70 iterations
+    # (crouched starts, tests/test_learning.py: 34 % vs 26 %).
     return Preset(
         name="cpu",
         num_envs=512,
