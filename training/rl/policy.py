@@ -222,6 +222,11 @@ class PolicyHead(nn.Module):
         return self.forward_all(obs).actions
 
 
+def observed_uprightness(obs: TensorDict) -> torch.Tensor:
+    """(B,) -g_z of the newest frame of the raw "policy" history: projected gravity is its last 3 values."""
+    return -obs["policy"][:, -1].float()
+
+
 class UprightScaledGaussian(GaussianDistribution):
     """rsl-rl's Gaussian (scalar std, clamped to `std_range`) times a factor of the torso's uprightness u:
     1 below `uprightness[0]`, `upright_scale` above `uprightness[1]`, linear between. u is read from the raw
@@ -273,8 +278,7 @@ class MoEActorModel(MLPModel):
         mean = self.last_output.actions
         if stochastic_output:
             if isinstance(self.distribution, UprightScaledGaussian):
-                # -g_z of the newest frame: projected gravity is the last 3 values of the history
-                self.distribution.upright = -obs["policy"][:, -1].float()
+                self.distribution.upright = observed_uprightness(obs)
             self.distribution.update(mean)
             return self.distribution.sample()
         return self.distribution.deterministic_output(mean)

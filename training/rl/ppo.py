@@ -19,7 +19,13 @@ from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
 
 from fallrec.training.rl import aux_losses
-from fallrec.training.rl.policy import HeadOutput, MoEActorModel, PolicyCfg, UprightScaledGaussian
+from fallrec.training.rl.policy import (
+    HeadOutput,
+    MoEActorModel,
+    PolicyCfg,
+    UprightScaledGaussian,
+    observed_uprightness,
+)
 from fallrec.training.rl.presets import AlgoCfg
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["critic"]}
@@ -164,7 +170,7 @@ class MoEPPO(PPO):
                 next_obs = all_obs[next_idx[(first + torch.arange(num_l2c2, device=self.device)).reshape(-1)]]
                 next_actor, next_critic = self.actor.get_latent(next_obs), self.critic.get_latent(next_obs)
         # MoEActorModel.forward's input to UprightScaledGaussian: projected gravity is the last 3 values of "policy"
-        upright = -obs["policy"][:, -1].float() if isinstance(self.actor.distribution, UprightScaledGaussian) else None
+        upright = observed_uprightness(obs) if isinstance(self.actor.distribution, UprightScaledGaussian) else None
         height = obs[HEIGHT_KEY].reshape(-1).float() if HEIGHT_KEY in obs.keys() else None
         for _ in range(self.num_learning_epochs):
             for i in range(self.num_mini_batches):

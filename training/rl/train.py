@@ -366,13 +366,14 @@ class Trainer:
         fps = samples / (collect_time + learn_time)
         env_means = stats.pop_log_means()
         gate = alg.gate_usage.tolist() if alg.gate_usage is not None else []
+        std = alg.actor.output_std.mean().item()
         height_cm = 100 * losses["height_mse"] ** 0.5 if "height_mse" in losses else None
         if self.writer is not None:
             w = self.writer
             for key, value in losses.items():
                 w.add_scalar(f"Loss/{key}", value, it)
             w.add_scalar("Loss/learning_rate", alg.learning_rate, it)
-            w.add_scalar("Policy/mean_std", alg.actor.output_std.mean().item(), it)
+            w.add_scalar("Policy/mean_std", std, it)
             for i, g in enumerate(gate):
                 w.add_scalar(f"Gate/expert_{i}", g, it)
             if height_cm is not None:
@@ -392,7 +393,6 @@ class Trainer:
         reward = f"{stats.mean_return:7.2f}" if stats.mean_return is not None else "    n/a"
         success = _percent(stats.success_rate)
         unassisted = _percent(stats.unassisted_success_rate)
-        std = alg.actor.output_std.mean().item()
         height = f"{height_cm:5.2f} cm" if height_cm is not None else "  n/a"
         gates = " ".join(f"{g:.2f}" for g in gate) or "n/a"
         return (f"it {it:5d} | {fps / 1000:5.1f}k samples/s (collect {collect_time:.2f}s learn {learn_time:.2f}s) | "
