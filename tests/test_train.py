@@ -369,13 +369,15 @@ def test_fake_task_learning_improves_return(tmp_path):
 def test_real_env_assisted_rising_improves_return_and_success(tmp_path):
     """Easy setting of the real env: robots lying on their back or front, a constant assist force of 0.5 body
     weight at the head (the curriculum frozen), no randomization, pushes or slopes, 3 s episodes. The untrained
-    policy stands up in few of these episodes (measured 9 %); a short run must raise return and success."""
+    policy stands up in few of these episodes (measured 14 %; 52 % after 60 iterations, 128 robots); a short run
+    must raise return and success."""
     from fallrec.training.sim.env import FallRecoveryEnv
 
     def easy_env(cfg, num_envs, seed):
         cfg.resets.postures = ("supine", "prone")
-        cfg.resets.arbitrary_fraction = cfg.resets.stand_fraction = 0.0
+        cfg.resets.arbitrary_fraction = cfg.resets.stand_fraction = cfg.resets.crouch_fraction = 0.0
         cfg.resets.bank_size_per_posture = 32
+        cfg.probe_fraction = 0.0  # every robot gets the assist, so `returns` and `success` cover the same episodes
         cfg.randomization.enabled = False
         cfg.terrain.slope_fraction = 0.0
         cfg.episode_s = 3.0
@@ -388,15 +390,17 @@ def test_real_env_assisted_rising_improves_return_and_success(tmp_path):
     preset = get_preset("cpu")
     preset.policy = dataclasses.replace(preset.policy, init_std=0.5)
     preset.save_interval = 1000
-    trainer = Trainer(preset, tmp_path, 64, 0, env_factory=easy_env, export_on_finish=False)
-    # Episodes start in sync (150 steps = 6.25 iterations), so each round of 64 finished episodes is full-length:
+    preset.random_initial_episode_time = False
+    num_envs = 128
+    trainer = Trainer(preset, tmp_path, num_envs, 0, env_factory=easy_env, export_on_finish=False)
+    # Episodes start in sync (150 steps = 6.25 iterations), so each round of num_envs finished episodes is full-length:
     # compare the first round with the last one.
     trainer.learn(7)
-    early_return = statistics.fmean(list(trainer.stats.returns)[:64])
-    early_success = statistics.fmean(list(trainer.stats.success)[:64])
+    early_return = statistics.fmean(list(trainer.stats.returns)[:num_envs])
+    early_success = statistics.fmean(list(trainer.stats.success)[:num_envs])
     trainer.learn(int(os.getenv("FALLREC_LEARN_ITERS", "60")))
-    late_return = statistics.fmean(list(trainer.stats.returns)[-64:])
-    late_success = statistics.fmean(list(trainer.stats.success)[-64:])
+    late_return = statistics.fmean(list(trainer.stats.returns)[-num_envs:])
+    late_success = statistics.fmean(list(trainer.stats.success)[-num_envs:])
     print(f"return {early_return:.2f} -> {late_return:.2f}, success {early_success:.2f} -> {late_success:.2f}")
     assert late_return > early_return + 0.2 * abs(early_return), (early_return, late_return)
     assert late_success > early_success + 0.1, (early_success, late_success)
