@@ -211,8 +211,13 @@ def test_report_from_synthetic_results():
     ablation = eval_report.CheckpointResult(
         **{**vars(result), "name": "cpu/mlp", "group": "Ablations", "description": "w/o MoE", "gate_sum": None}
     )
+    route = eval_report.CheckpointResult(
+        **{**vars(result), "name": "cpu/reverse", "group": "Training routes", "description": "reverse",
+           "gate_sum": None}
+    )
     md = eval_report.markdown(
-        eval_report.build_report([ablation, result], cfg, {"total_s": 1.0, "threads": 2}, seed=0, n_resamples=50)
+        eval_report.build_report([route, ablation, result], cfg, {"total_s": 1.0, "threads": 2}, seed=0,
+                                 n_resamples=50)
     )
     table3 = md.split("## Table III")[1].split("##")[0]
     assert (
@@ -220,6 +225,8 @@ def test_report_from_synthetic_results():
         < table3.index("| synthetic |")
         < table3.index("*Ablations*")
         < table3.index("| cpu/mlp (w/o MoE) |")
+        < table3.index("*Training routes*")
+        < table3.index("| cpu/reverse (reverse) |")
     )
 
 

@@ -19,7 +19,7 @@ import torch
 from fake_env import FakeFallEnv, fake_env_factory
 
 from fallrec.training.rl.policy_io import CheckpointError, load_policy, read_checkpoint
-from fallrec.training.rl.presets import ABLATIONS, get_preset, preset_names, preset_to_dict
+from fallrec.training.rl.presets import ABLATIONS, VARIANTS, get_preset, preset_names, preset_to_dict
 from fallrec.training.rl.train import Trainer, env_cfg_from_overrides
 
 TESTS_DIR = Path(__file__).resolve().parent
@@ -90,11 +90,11 @@ def test_cpu_preset_keeps_the_method_and_changes_only_sizes():
     assert {k.rsplit(".", 1)[-1] for k in diff} <= size_fields, diff
 
 
-@pytest.mark.parametrize("name", list(ABLATIONS))
-def test_each_ablation_flips_exactly_its_fields(name):
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_each_ablation_and_route_flips_exactly_its_fields(name):
     base, ablated = preset_to_dict(get_preset("cpu")), preset_to_dict(get_preset(name))
     base.pop("name"), ablated.pop("name")
-    expected = ABLATIONS[name][1]
+    expected = VARIANTS[name][1]
     for path, value in expected.items():
         if path.startswith("env."):
             assert ablated["env_overrides"][path.removeprefix("env.")] == value
@@ -119,6 +119,8 @@ def test_env_overrides_reach_env_cfg():
     cfg = env_cfg_from_overrides(get_preset("no-phi").env_overrides)
     assert cfg.rewards.use_phi is False and cfg.rewards.adaptive_sigma is True
     assert env_cfg_from_overrides(get_preset("no-adaptive").env_overrides).rewards.adaptive_sigma is False
+    reverse = env_cfg_from_overrides(get_preset("reverse").env_overrides)
+    assert reverse.getup_starts.fraction > 0 and reverse.curriculum.assist_force is False
     with pytest.raises(ValueError, match="rewards.nope"):
         env_cfg_from_overrides({"rewards.nope": 1})
 
@@ -127,7 +129,7 @@ def test_cli_help_lists_presets_and_rejects_unknown():
     out = subprocess.run(
         [PYTHON, "-m", "fallrec.training.rl.train", "--help"], capture_output=True, text=True, check=True
     ).stdout
-    for name in ("paper", "cpu", *ABLATIONS):
+    for name in ("paper", "cpu", *VARIANTS):
         assert name in out
     bad = subprocess.run(
         [PYTHON, "-m", "fallrec.training.rl.train", "--preset", "bogus", "--out", "/tmp/x"],

@@ -52,7 +52,7 @@ class CheckpointResult:
     elapsed_s: float
     cpu_s: float = 0.0              # process CPU time, all threads
     unstable_resets: int = 0        # robots the env reset for exploding physics (failed trials)
-    group: str = "Baselines"        # Table III section: "Baselines" or "Ablations"
+    group: str = "Baselines"        # Table III section: "Baselines", "Ablations" or "Training routes"
     description: str = ""
     compute: dict | None = None     # controller wall time per control step (rollout.ComputeMeter.summary)
 
@@ -153,9 +153,10 @@ def _settings(cfg: dict) -> str:
 
 
 def _table3_rows(cks: list[dict], keys: list[str]) -> list[list[str]]:
-    """Rows under the paper's section headings (Baselines, then Ablations), each in command-line order."""
+    """Rows under the paper's section headings (Baselines, then Ablations), then ours (Training routes), each in
+    command-line order."""
     rows = []
-    for group in ("Baselines", "Ablations"):
+    for group in ("Baselines", "Ablations", "Training routes"):
         members = [c for c in cks if c["group"] == group]
         if members and len({c["group"] for c in cks}) > 1:
             rows.append([f"*{group}*"] + [""] * len(keys))

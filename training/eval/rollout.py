@@ -115,14 +115,17 @@ BASELINE_DESCRIPTIONS = {"limp": "motors off, zero torque", "hold": "PD hold of 
 
 
 def table_group(c: Controller) -> tuple[str, str]:
-    """Table III section and description: presets '<base>/<ablation>' are ablations, the rest baselines."""
-    from fallrec.training.rl.presets import ABLATIONS
+    """Table III section and description: presets '<base>/<ablation>' are ablations, '<base>/<route>' training
+    routes, the rest baselines."""
+    from fallrec.training.rl.presets import ABLATIONS, ROUTES
 
     if c.kind in BASELINE_DESCRIPTIONS:
         return "Baselines", BASELINE_DESCRIPTIONS[c.kind]
     ablation = str(c.metadata.get("preset", "")).rpartition("/")[2]
     if ablation in ABLATIONS:
         return "Ablations", ABLATIONS[ablation][0]
+    if ablation in ROUTES:
+        return "Training routes", ROUTES[ablation][0]
     return "Baselines", ""
 
 

@@ -102,6 +102,12 @@ ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "no-phi": ("w/o time-based shaping phi(t)", {"env.rewards.use_phi": False}),
     "no-adaptive": ("w/o adaptive sigma (fixed)", {"env.rewards.adaptive_sigma": False}),
 }
+# Training routes (issue 12, item 4): other ways to make the get-up reachable, built on a base the same way.
+ROUTES: dict[str, tuple[str, dict[str, Any]]] = {
+    "reverse": ("reverse curriculum on recorded planner get-ups (assets/getups), no assist force",
+                {"env.getup_starts.fraction": 0.3, "env.curriculum.assist_force": False}),
+}
+VARIANTS = {**ABLATIONS, **ROUTES}
 
 
 def apply_overrides(preset: Preset, overrides: dict[str, Any]) -> None:
@@ -119,20 +125,21 @@ def apply_overrides(preset: Preset, overrides: dict[str, Any]) -> None:
 
 
 def preset_names() -> list[str]:
-    """Valid names: the bases, and each ablation on each base as `<ablation>` (on cpu) or `<base>/<ablation>`."""
-    return [*BASES, *ABLATIONS, *(f"{b}/{a}" for b in BASES for a in ABLATIONS)]
+    """Valid names: the bases, and each ablation or route on each base as `<variant>` (on cpu) or
+    `<base>/<variant>`."""
+    return [*BASES, *VARIANTS, *(f"{b}/{a}" for b in BASES for a in VARIANTS)]
 
 
 def get_preset(name: str) -> Preset:
-    """Resolve a preset name. A bare ablation name builds on `cpu`, the preset the shipped policy uses."""
+    """Resolve a preset name. A bare ablation or route name builds on `cpu`, the preset the shipped policy uses."""
     base_name, _, ablation = name.rpartition("/") if "/" in name else ("", "", name)
     if not base_name and ablation in BASES:
         return BASES[ablation]()
     base_name = base_name or "cpu"
-    if base_name not in BASES or ablation not in ABLATIONS:
+    if base_name not in BASES or ablation not in VARIANTS:
         raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(preset_names())}")
     preset = BASES[base_name]()
-    apply_overrides(preset, ABLATIONS[ablation][1])
+    apply_overrides(preset, VARIANTS[ablation][1])
     preset.name = name if "/" in name else f"{base_name}/{ablation}"
     return preset
 
@@ -151,5 +158,5 @@ def preset_from_dict(data: dict[str, Any]) -> Preset:
 
 def describe_presets() -> str:
     lines = ["paper: Table II (4096 envs, 6 experts 512-256-128)", "cpu: same method sized for 2 CPU cores"]
-    lines += [f"{n}: {d} (on cpu; '<base>/{n}' for another base)" for n, (d, _) in ABLATIONS.items()]
+    lines += [f"{n}: {d} (on cpu; '<base>/{n}' for another base)" for n, (d, _) in VARIANTS.items()]
     return "\n".join(lines)

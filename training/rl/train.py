@@ -395,9 +395,11 @@ class Trainer:
         unassisted = _percent(stats.unassisted_success_rate)
         height = f"{height_cm:5.2f} cm" if height_cm is not None else "  n/a"
         gates = " ".join(f"{g:.2f}" for g in gate) or "n/a"
+        depth = env_means.get("Curriculum/getup_depth")  # only with getup starts (the `reverse` route)
+        depth = f" | getup depth {depth:.2f}" if depth is not None else ""
         return (f"it {it:5d} | {fps / 1000:5.1f}k samples/s (collect {collect_time:.2f}s learn {learn_time:.2f}s) | "
                 f"reward {reward} | success {success} unassisted {unassisted} | std {std:.2f} | "
-                f"height err {height} | gate [{gates}] | lr {alg.learning_rate:.1e}")
+                f"height err {height} | gate [{gates}] | lr {alg.learning_rate:.1e}{depth}")
 
     def _check_ranks_in_sync(self) -> None:
         """All ranks must end with the same parameters (averaged gradients, same updates); record the checksums."""

@@ -104,6 +104,20 @@ class ResetCfg:
 
 
 @dataclass
+class GetupStartCfg:
+    """Reverse curriculum on recorded get-ups (planner/getups.py records them with the privileged planner):
+    a `fraction` of resets starts from a state along one, drawn from its last `depth` part (each ends in a
+    quiet stand). Depth grows by `depth_step` each time the success of these starts over `window_episodes` exceeds
+    `success_threshold`, until episodes start from the fallen pose itself (depth 1): no crane is ever needed."""
+    fraction: float = 0.0
+    path: str | None = None           # .npz; None: assets/getups/<robot>.npz
+    depth_init: float = 0.1
+    depth_step: float = 0.1
+    success_threshold: float = 0.6
+    window_episodes: int = 128
+
+
+@dataclass
 class TerrainCfg:
     slope_fraction: float = 0.3       # fraction of robots on a slope, the rest on flat ground
     slope_deg: Range = (0.0, 15.0)
@@ -134,13 +148,20 @@ class EnvCfg:
     resets: ResetCfg = field(default_factory=ResetCfg)
     terrain: TerrainCfg = field(default_factory=TerrainCfg)
     termination: TerminationCfg = field(default_factory=TerminationCfg)
+    getup_starts: GetupStartCfg = field(default_factory=GetupStartCfg)
 
     def validate(self) -> None:
         if not 0.0 <= self.probe_fraction < 1.0:
             raise ValueError(f"probe_fraction must lie in [0, 1), got {self.probe_fraction}")
-        fractions = (self.resets.arbitrary_fraction, self.resets.stand_fraction, self.resets.crouch_fraction)
+        fractions = (self.resets.arbitrary_fraction, self.resets.stand_fraction, self.resets.crouch_fraction,
+                     self.getup_starts.fraction)
         if min(fractions) < 0 or sum(fractions) > 1 + 1e-9:
-            raise ValueError(f"resets: arbitrary/stand/crouch fractions must be >= 0 and sum to <= 1, got {fractions}")
+            raise ValueError("resets: arbitrary/stand/crouch and getup_starts fractions must be >= 0 and sum to "
+                             f"<= 1, got {fractions}")
+        g = self.getup_starts
+        if not (0.0 < g.depth_init <= 1.0 and 0.0 < g.depth_step <= 1.0 and g.window_episodes >= 1):
+            raise ValueError(f"getup_starts: depth_init and depth_step must lie in (0, 1], window_episodes >= 1, "
+                             f"got {g.depth_init}, {g.depth_step}, {g.window_episodes}")
         if self.episode_s <= 0 or self.decimation < 1 or self.history < 1 or self.nthread < 1:
             raise ValueError("episode_s, decimation, history and nthread must be positive")
         if self.action.mode not in ("default_offset", "current_offset"):

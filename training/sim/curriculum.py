@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import CurriculumCfg
+from .config import CurriculumCfg, GetupStartCfg
 
 
 class PostureCurriculum:
@@ -110,3 +110,29 @@ class VelocityCurriculum:
 
     def limit(self, safe: float, loose: float) -> float:
         return safe + self.level * (loose - safe)
+
+
+class ReverseCurriculum:
+    """How far back along recorded get-ups the `getup` starts reach: `depth` = 0.1 draws states from the last
+    tenth before the first stand, 1 from anywhere including the fallen pose itself. It deepens by `depth_step`
+    whenever a window of these starts succeeds often enough (Florensa et al., 2017, "Reverse Curriculum
+    Generation": start near the goal, move the starts away as the policy masters them)."""
+
+    def __init__(self, cfg: GetupStartCfg):
+        self.cfg = cfg
+        self.depth = cfg.depth_init
+        self.window = SuccessWindow(cfg.window_episodes)
+
+    def update(self, success: np.ndarray) -> None:
+        rate = self.window.add(success)
+        if rate is not None and rate > self.cfg.success_threshold:
+            self.depth = min(1.0, self.depth + self.cfg.depth_step)
+
+    def state_dict(self) -> dict:
+        w = self.window
+        return {"depth": self.depth, "count": w.count, "successes": w.successes, "last_rate": w.last_rate}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.depth = state["depth"]
+        self.window.count, self.window.successes, self.window.last_rate = (
+            state["count"], state["successes"], state["last_rate"])

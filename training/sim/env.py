@@ -18,10 +18,17 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from .config import EnvCfg, TerrainCfg
-from .curriculum import AssistForceCurriculum, PostureCurriculum, SuccessWindow, TrainingSchedule, VelocityCurriculum
+from .curriculum import (
+    AssistForceCurriculum,
+    PostureCurriculum,
+    ReverseCurriculum,
+    SuccessWindow,
+    TrainingSchedule,
+    VelocityCurriculum,
+)
 from .latency import ActionDelay, ObservationDelay
 from .randomization import ModelWriter, PhysicalParams, sample_params
-from .resets import POSTURES, PoseBank
+from .resets import POSTURES, GetupBank, PoseBank
 from .rewards import GROUP_STAGES, REWARD_TERMS, AdaptiveSigma, RewardInputs, phi, stability_errors, stage_of
 from .robot import load_robot
 from .rotations import quat_rotate, rotate_free_pose
@@ -65,6 +72,9 @@ class FallRecoveryEnv(VecEnv):
         self.params = PhysicalParams.nominal(num_envs, float(self.model.geom_friction[0, 0]))
         self._writer = ModelWriter(self.model, robot.base_body)
         self.pose_bank = PoseBank.load_or_build(robot, self.model, cfg.resets, cfg.nthread)
+        g = cfg.getup_starts
+        self.getup_bank = GetupBank.load(g.path or GetupBank.default_path(robot), self.model, robot.name) \
+            if g.fraction > 0 else None
         self.action_delay = ActionDelay(num_envs, self.num_actions, cfg.decimation)
         self.obs_delay = ObservationDelay(num_envs, self.layout.proprio_end, 2 * cfg.decimation + 1)
 
@@ -84,6 +94,7 @@ class FallRecoveryEnv(VecEnv):
         self._term_sums = np.zeros((num_envs, len(REWARD_TERMS)))
         self._prev_dq = np.zeros((num_envs, self.num_actions))
         self.ground_normal = np.tile([0.0, 0.0, 1.0], (num_envs, 1))
+        self.recovery_offset = np.zeros(num_envs)  # s of recovery already done at the start (getup starts)
 
         # Curricula and the adaptive tracking factor.
         c = cfg.curriculum
@@ -93,6 +104,7 @@ class FallRecoveryEnv(VecEnv):
         self.assist = AssistForceCurriculum(c)
         self.velocity_curriculum = VelocityCurriculum(c)
         self.schedule = TrainingSchedule(c)
+        self.reverse_curriculum = ReverseCurriculum(cfg.getup_starts)
         self.sigma = AdaptiveSigma(cfg.rewards.sigma_ema_rate, cfg.rewards.sigma_min_fraction,
                                    cfg.rewards.adaptive_sigma)
         self._term_weight = np.array([cfg.rewards.term_weight_overrides.get(t.name, t.weight) for t in REWARD_TERMS])
@@ -103,7 +115,10 @@ class FallRecoveryEnv(VecEnv):
             raise ValueError(f"unknown reward terms in term_weight_overrides: {sorted(unknown)}")
         self.unstable_count = 0
         # posture_id indexes this: the curriculum's postures first, then the remaining ones.
-        self.posture_order = cfg.resets.postures + tuple(p for p in POSTURES if p not in cfg.resets.postures)
+        # "getup": a start along a recorded get-up (GetupStartCfg), not a posture of the pose bank.
+        self.posture_order = cfg.resets.postures + tuple(p for p in POSTURES if p not in cfg.resets.postures) \
+            + ("getup",)
+        self._getup_id = len(self.posture_order) - 1
         # Starts with no fall to recover from: phi(t) does not pace them (see recovery_time).
         self._upright_start_ids = np.array([self.posture_order.index(p) for p in ("stand", "crouch")])
         # The unassisted probe: a fixed slice of robots (the last ones) that always runs the real task - fallen
@@ -261,8 +276,9 @@ class FallRecoveryEnv(VecEnv):
         """phi(t)'s t: time since the recovery began. A robot that starts standing or crouched on its feet has no
         fall to recover from, so its t is 0 and phi = 1 (eq. 11's t <= 0 branch); otherwise its stability reward
         would be negative for 2 s and it would be paid to stay below stage III first (measured on crouched
-        starts: returns below zero, 8 % standing)."""
-        return np.where(np.isin(self.posture_id, self._upright_start_ids), 0.0, self.episode_time)
+        starts: returns below zero, 8 % standing). A start along a recorded get-up continues that get-up's clock."""
+        return np.where(np.isin(self.posture_id, self._upright_start_ids), 0.0,
+                        self.episode_time + self.recovery_offset)
 
     @property
     def assist_fraction(self) -> float:
@@ -311,6 +327,9 @@ class FallRecoveryEnv(VecEnv):
         if len(fallen):
             self.posture_curriculum.update(self.posture_id[ids][fallen], s.base_height[ids][fallen])
         rate = self.success_window.add(success[~probe])  # the probe must not move the curricula
+        getup = (self.posture_id[ids] == self._getup_id) & ~probe
+        if getup.any():
+            self.reverse_curriculum.update(success[getup])
         if rate is not None and rate > self.cfg.curriculum.success_threshold:
             self.assist.advance()
             self.velocity_curriculum.advance()
@@ -334,6 +353,9 @@ class FallRecoveryEnv(VecEnv):
             "Curriculum/window_success_rate": self.success_window.last_rate,
             "Env/unstable_resets_total": float(self.unstable_count),
         }
+        if self.getup_bank is not None:
+            log["Curriculum/getup_depth"] = self.reverse_curriculum.depth
+            log["Curriculum/getup_window_success_rate"] = self.reverse_curriculum.window.last_rate
         for name, p in zip(self.posture_curriculum.postures, self.posture_curriculum.probabilities(), strict=True):
             log[f"Curriculum/posture_prob/{name}"] = float(p)
         for name, sig in self.sigma.sigma.items():
@@ -343,9 +365,10 @@ class FallRecoveryEnv(VecEnv):
     def _sample_postures(self, n: int) -> np.ndarray:
         r = self.cfg.resets
         fallen = self.rng.choice(len(r.postures), n, p=self.posture_curriculum.probabilities())
-        # One uniform draw splits into [arbitrary | stand | crouch | fallen (by the curriculum)].
-        extra = ("arbitrary", "stand", "crouch")
-        edges = np.cumsum([r.arbitrary_fraction, r.stand_fraction, r.crouch_fraction])
+        # One uniform draw splits into [arbitrary | stand | crouch | getup | fallen (by the curriculum)].
+        extra = ("arbitrary", "stand", "crouch", "getup")
+        edges = np.cumsum([r.arbitrary_fraction, r.stand_fraction, r.crouch_fraction,
+                           self.cfg.getup_starts.fraction])
         slot = np.searchsorted(edges, self.rng.random(n), side="right")
         names = np.array(r.postures + extra)
         return names[np.where(slot < len(extra), len(r.postures) + slot, fallen)]
@@ -369,15 +392,30 @@ class FallRecoveryEnv(VecEnv):
         self.ground_normal[ids] = self.params.ground_normal(ids)
         for i in ids:
             self._writer.write(self.models[i], self.params, int(i))
-        qpos = np.stack([self.pose_bank.sample(str(n), self.rng) for n in names])
-        self._place_on_ground(ids, qpos)
+        getup = names == "getup"
+        qpos = np.zeros((len(ids), self.model.nq))
+        qvel = np.zeros((len(ids), self.model.nv))
+        for k in np.flatnonzero(~getup):
+            qpos[k] = self.pose_bank.sample(str(names[k]), self.rng)
+        self.recovery_offset[ids] = 0.0
+        if getup.any():
+            qpos[getup], qvel[getup], self.recovery_offset[ids[getup]] = self.getup_bank.sample(
+                self.rng, self.reverse_curriculum.depth, int(getup.sum()))
+        self._place_on_ground(ids, qpos, qvel)
         self.posture_id[ids] = [self.posture_order.index(str(n)) for n in names]
         self._start_episode(ids)
 
-    def _place_on_ground(self, ids: np.ndarray, qpos: np.ndarray) -> None:
-        """Rotate flat-ground poses onto each robot's tilted ground (planes pass through the origin)."""
+    def _place_on_ground(self, ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
+        """Rotate flat-ground poses (and velocities) onto each robot's tilted ground (planes pass through the
+        origin). A free joint's linear velocity is in the world frame and turns with the pose; its angular
+        velocity is in the body frame and does not."""
+        rot = self.params.ground_quat(ids)
         self.state[ids] = 0.0
-        self.state[ids, self._qpos] = rotate_free_pose(qpos, self.params.ground_quat(ids))
+        self.state[ids, self._qpos] = rotate_free_pose(qpos, rot)
+        if qvel is not None:
+            qvel = np.array(qvel, dtype=np.float64)
+            qvel[:, :3] = quat_rotate(rot, qvel[:, :3])
+            self.state[ids, self._qvel] = qvel
 
     def _start_episode(self, ids: np.ndarray) -> None:
         """Fill every per-episode buffer of `ids` from their current state (one forward pass each)."""
@@ -496,6 +534,7 @@ class FallRecoveryEnv(VecEnv):
             "sigma": self.sigma.state_dict(),
             "schedule_iteration": self.schedule.iteration,
             "unstable_count": self.unstable_count,
+            "reverse_curriculum": self.reverse_curriculum.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -509,6 +548,8 @@ class FallRecoveryEnv(VecEnv):
         self.sigma.load_state_dict(state["sigma"])
         self.schedule.iteration = state["schedule_iteration"]
         self.unstable_count = state["unstable_count"]
+        if "reverse_curriculum" in state:  # absent in checkpoints from before getup starts
+            self.reverse_curriculum.load_state_dict(state["reverse_curriculum"])
 
     def close(self) -> None:
         self._rollout.close()

@@ -1,4 +1,4 @@
-"""Initial states: the four fallen postures, `arbitrary`, `stand`, `crouch` and the pose bank.
+"""Initial states: the four fallen postures, `arbitrary`, `stand`, `crouch`, the pose bank, and recorded get-ups.
 
 Fallen starts come from a randomized drop-and-settle (posture orientation with noise, random heading, joint
 offsets and scaling, a limp settle). Settling is the expensive part, so settled poses are precomputed once
@@ -175,3 +175,68 @@ class PoseBank:
     def sample(self, posture: str, rng: np.random.Generator) -> np.ndarray:
         bank = self.poses[posture]
         return bank[rng.integers(len(bank))]
+
+
+class GetupBankError(ValueError):
+    """A get-up recording that is missing, corrupt, or made for another robot."""
+
+
+class GetupBank:
+    """Recorded get-ups (planner/getups.py): the states of each trajectory from its fallen start to the quiet
+    stand that ends it, for starts along them (`getup` resets, GetupStartCfg). Arrays: qpos (F, nq), qvel (F, nv),
+    start (T,) first frame of each trajectory, stand (T,) its frames to that stand, frame_dt (s)."""
+
+    def __init__(self, qpos: np.ndarray, qvel: np.ndarray, start: np.ndarray, stand: np.ndarray, frame_dt: float,
+                 postures: np.ndarray | None = None):
+        self.qpos, self.qvel = np.asarray(qpos, np.float64), np.asarray(qvel, np.float64)
+        self.start, self.stand = np.asarray(start, np.int64), np.asarray(stand, np.int64)
+        self.frame_dt = float(frame_dt)
+        self.postures = postures if postures is not None else np.full(len(self.start), "?")
+        if not (len(self.start) == len(self.stand) > 0 and len(self.qpos) == len(self.qvel)
+                and (self.start + self.stand < len(self.qpos)).all() and (self.stand >= 0).all()):
+            raise GetupBankError("get-up bank: inconsistent arrays (start/stand frames outside the recording)")
+
+    @staticmethod
+    def default_path(robot: RobotDescription) -> Path:
+        return Path(robot.mjcf_path).resolve().parents[1] / "getups" / f"{robot.name}.npz"
+
+    @classmethod
+    def load(cls, path: str | Path, model: mujoco.MjModel, robot_name: str) -> GetupBank:
+        path = Path(path)
+        if not path.exists():
+            raise GetupBankError(f"{path}: no get-up recording (make one with fallrec-record-getups --out {path})")
+        try:
+            with np.load(path) as z:
+                arrays = {k: z[k] for k in ("qpos", "qvel", "start", "stand", "frame_dt", "robot", "postures")}
+        except (OSError, ValueError, KeyError) as e:
+            raise GetupBankError(f"{path}: not a get-up recording ({e})") from e
+        recorded, nq, nv = str(arrays["robot"]), arrays["qpos"].shape[1:], arrays["qvel"].shape[1:]
+        if recorded != robot_name or nq != (model.nq,) or nv != (model.nv,):
+            raise GetupBankError(f"{path}: recorded for robot {recorded!r} (qpos {nq}, qvel {nv}), not for "
+                                 f"{robot_name!r} (nq={model.nq}, nv={model.nv})")
+        return cls(arrays["qpos"], arrays["qvel"], arrays["start"], arrays["stand"], float(arrays["frame_dt"]),
+                   arrays["postures"])
+
+    def save(self, path: str | Path, robot_name: str) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.tmp{os.getpid()}.npz")
+        np.savez_compressed(tmp, qpos=self.qpos.astype(np.float32), qvel=self.qvel.astype(np.float32),
+                            start=self.start, stand=self.stand, frame_dt=self.frame_dt, robot=robot_name,
+                            postures=np.asarray(self.postures, dtype=str))
+        os.replace(tmp, path)
+
+    def __len__(self) -> int:
+        return len(self.start)
+
+    def sample(self, rng: np.random.Generator, depth: float, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """n states from the last `depth` part of random trajectories, up to their end: (qpos, qvel,
+        seconds since that trajectory's fall began). Base xy is moved back to the origin."""
+        traj = rng.integers(len(self.start), size=n)
+        stand = self.stand[traj]
+        lo = np.floor((1.0 - depth) * stand).astype(np.int64)
+        k = lo + (rng.random(n) * (stand - lo + 1)).astype(np.int64)
+        frame = self.start[traj] + np.minimum(k, stand)
+        qpos = self.qpos[frame].copy()
+        qpos[:, :2] = 0.0
+        return qpos, self.qvel[frame].copy(), np.minimum(k, stand) * self.frame_dt
