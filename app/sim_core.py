@@ -193,10 +193,14 @@ class SimCore:
         return {}
 
     # -- posing ------------------------------------------------------------------------------------------
-    def set_preset(self, name: str) -> None:
+    def set_preset(self, name: str, seed: int | None = None) -> None:
+        """`seed` makes the drawn pose reproducible (app/getup_sequence.py): it restarts the env's generator,
+        which is all reset_envs draws from; the GUI leaves it None and gets a fresh pose each click."""
         if name not in PRESETS:
             raise ValueError(f"unknown pose preset {name!r}")
         self.end_drag()
+        if seed is not None:  # the same generator object: nothing that holds a reference to it goes stale
+            self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
         self.env.reset_envs(self._ids, posture=name)  # a pose from the training pose bank, flat ground
         # reset_envs re-draws the physical parameters: put the user's back and the pose onto their ground.
         self._apply_params()

@@ -8,6 +8,7 @@ Screenshots go to $FALLREC_TEST_SHOTS (default: a temp folder).
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
 import tempfile
@@ -41,22 +42,32 @@ def _wait(cond, timeout=40.0, what="condition"):  # generous: software WebGL on 
     raise AssertionError(f"timed out waiting for {what}")
 
 
-@pytest.fixture(scope="module")
-def viewer(tmp_path_factory):
+def _require_chromium() -> None:
     if not shutil.which(CHROMIUM):
         if os.environ.get("FALLREC_REQUIRE_BROWSER"):  # CI: a missing browser is a failure
             pytest.fail(f"{CHROMIUM} is missing (apt-get install -y chromium)")
         pytest.skip("needs Debian's chromium (apt-get install -y chromium)")
-    from fallrec.app.viewer import ViewerApp
+
+
+def _lively_checkpoint(ckpt: Path) -> Path:
+    """Untrained, but a real checkpoint through the loader."""
     from fallrec.training.rl.policy import DeterministicPolicy, PolicyCfg
     from fallrec.training.rl.policy_io import save_policy
 
-    ckpt = tmp_path_factory.mktemp("ckpt") / "policy.pt"  # untrained, but a real checkpoint through the loader
     net = DeterministicPolicy(PolicyCfg(), 10)
     with torch.no_grad():  # a lively untrained net: a fresh one barely moves, so its gates barely change
         net.head.gate[-1].weight.mul_(30.0)
         net.head.experts.scale_output_layer(100.0)
     save_policy(ckpt, net, {"preset": "browser-test"})
+    return ckpt
+
+
+@pytest.fixture(scope="module")
+def viewer(tmp_path_factory):
+    _require_chromium()
+    from fallrec.app.viewer import ViewerApp
+
+    ckpt = _lively_checkpoint(tmp_path_factory.mktemp("ckpt") / "policy.pt")
     app = ViewerApp(host="127.0.0.1", port=0, checkpoint=str(ckpt))
     yield app
     app.close()
@@ -175,3 +186,29 @@ def test_mouse_drag_pulls_the_robot_and_tabs_share_the_sim(viewer, page):
     _wait(lambda: sim.paused, what="pause from the second tab")
     _wait(lambda: page.get_by_role("button", name="Run").count() == 1, what="the first tab to show Run")
     other.close()
+
+
+def test_getup_sequence_writes_a_row_and_its_sidecar(tmp_path):
+    """The README get-up tool end to end (its own viewer and browser): one posture, two frames 0.2 s apart."""
+    _require_chromium()
+    from PIL import Image
+
+    from fallrec.app import getup_sequence as gs
+
+    ckpt = _lively_checkpoint(tmp_path / "policy.pt")
+    t0 = time.time()
+    gs.main(["--checkpoint", str(ckpt), "--postures", "left", "--times", "0,0.2", "--out", str(tmp_path)])
+    print(f"getup sequence (1 posture, 2 frames) took {time.time() - t0:.1f} s")
+    img = Image.open(tmp_path / "getup_left.png")
+    w, h = gs.expected_size(2)
+    assert img.size == (w, h)
+    row = np.asarray(img.convert("RGB"), dtype=np.float32)
+    first, second = row[:gs.FRAME_PX, :gs.FRAME_PX], row[:gs.FRAME_PX, -gs.FRAME_PX:]
+    assert first.std() > 5.0, "blank frame"
+    assert np.abs(first - second).max() > 30, "the two frames show the same picture: the robot did not move"
+    meta = json.loads((tmp_path / "getup_left.json").read_text())
+    assert {"checkpoint", "seed", "posture", "times", "frames", "success", "reproduces_precheck"} <= set(meta)
+    assert meta["posture"] == "left" and meta["seed"] == 0 and meta["checkpoint"] == str(ckpt)
+    assert meta["times"] == [0.0, 0.2]
+    assert [set(f) for f in meta["frames"]] == [{"t", "base_height", "uprightness", "standing", "unstable"}] * 2
+    assert meta["reproduces_precheck"]["identical"], meta["reproduces_precheck"]

@@ -73,6 +73,8 @@ class InsightPanel:
         if f.gate_weights is not None:
             g = f.gate_weights
             gates = bars_html([f"Expert {i + 1}" for i in range(len(g))], g, attr="data-gates")
+        elif f.controller == "MoE policy":  # paused before its first step since a reset or switch, or an MLP
+            gates = "<div class='fr-note'>No gate weights yet: run or step the policy (an MLP policy has none).</div>"
         else:
             gates = f"<div class='fr-note'>No gate weights: “{f.controller}” has no mixture of experts.</div>"
         torque = bars_html(self.joint_labels, f.torque_usage, css="torque", fmt="{:.0%}", attr="data-torque")

@@ -1,0 +1,398 @@
+"""README picture sequence: a policy getting up in the viewer, one row of frames per fallen posture.
+
+python -m fallrec.app.getup_sequence [--checkpoint PATH] [--postures supine,prone,left,right]
+    [--times 0,1,2,3,4,6] [--seed N] [--find-success N] [--out static/getup]
+
+Per posture, in the running viewer (paused): `SimCore.set_preset(posture, seed)` (the Pose tab's preset, with
+a fixed seed), the "MoE policy" controller, then the Step button's `SimLoop.step_once` up to each requested
+sim time. A frame is taken once the page has received the pose of that step (FrameCounter), so frames sit
+at exact sim times however slow the machine is. Before the browser, a plain SimCore (the viewer's env, no
+browser, no server) runs the same trial: it picks the seed for --find-success and checks that the viewer
+reproduced it.
+
+Writes <out>/getup_<posture>.png (frames side by side, cropped to the robot) and <out>/getup_<posture>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import queue
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from .screenshots import CHROMIUM, CHROMIUM_ARGS
+
+REPO = Path(__file__).resolve().parent.parent
+OUT = REPO / "static" / "getup"
+POSTURES = ("supine", "prone", "left", "right")
+TIMES = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0)
+FRAME_PX = 240  # each frame is FRAME_PX x FRAME_PX: small enough for a README row of six
+CAPTION_PX = 22
+GAP_PX = 4
+# Square crop, side = CROP_FRACTION x canvas height, centred CROP_CENTRE_Y down the canvas: the camera tracks
+# the base, and a standing robot reaches further below its base (legs) than above it (head).
+CROP_FRACTION = 0.5
+CROP_CENTRE_Y = 0.55
+VIEWPORT = {"width": 1100, "height": 700}  # fewer software-rendered pixels than the screenshots' 1440 x 900
+CONTROLLER = "MoE policy"
+
+# The floating control panel and the notifications cover part of the 3D canvas. Make them transparent rather
+# than removing them: the page keeps working as it is (the FrameCounter element lives in that panel).
+HIDE_OVERLAYS_JS = """() => {
+  for (const n of document.querySelectorAll('.mantine-Notifications-root')) n.style.display = 'none';
+  let el = document.querySelector('.fr-status');
+  while (el && getComputedStyle(el).position !== 'absolute') el = el.parentElement;
+  if (el) { el.style.opacity = '0'; el.style.pointerEvents = 'none'; }
+  return el !== null;
+}"""
+TWO_FRAMES_JS = "() => new Promise(done => requestAnimationFrame(() => requestAnimationFrame(done)))"
+FRAME_COUNT_JS = "() => Number(document.querySelector('[data-frame-count]')?.dataset.frameCount ?? -1)"
+
+
+# -- pure helpers ----------------------------------------------------------------------------------------------
+def parse_list(text: str) -> list[str]:
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
+def parse_times(text: str) -> list[float]:
+    times = [float(s) for s in parse_list(text)]
+    if not times or any(t < 0 for t in times) or bool((np.diff(times) <= 0).any()):
+        raise argparse.ArgumentTypeError(f"times must be increasing and >= 0, got {text!r}")
+    return times
+
+
+def step_counts(times: list[float], step_dt: float) -> list[int]:
+    """Control steps between consecutive frames (the first from the preset): frames land on the step grid."""
+    totals = [int(round(t / step_dt)) for t in times]
+    return [int(n) for n in np.diff([0] + totals)]
+
+
+def crop_box(canvas: dict, fraction: float = CROP_FRACTION, centre_y: float = CROP_CENTRE_Y) -> dict:
+    """Square clip (page coordinates) around the robot, kept inside the canvas."""
+    side = fraction * min(canvas["width"], canvas["height"])
+    y = min(max(centre_y * canvas["height"] - side / 2, 0.0), canvas["height"] - side)
+    return {"x": canvas["x"] + (canvas["width"] - side) / 2, "y": canvas["y"] + y, "width": side, "height": side}
+
+
+def stitch(frames: list[np.ndarray], gap: int = GAP_PX, background: int = 255) -> np.ndarray:
+    """Frames (H, W_i, 3 uint8, same H) side by side with `gap` background columns between them."""
+    if not frames:
+        raise ValueError("nothing to stitch")
+    h = frames[0].shape[0]
+    if any(f.shape[0] != h or f.ndim != 3 for f in frames):
+        raise ValueError("frames must be (H, W, C) with one height")
+    spacer = np.full((h, gap, frames[0].shape[2]), background, dtype=np.uint8)
+    parts: list[np.ndarray] = []
+    for k, f in enumerate(frames):
+        parts += [spacer, f] if k else [f]
+    return np.concatenate(parts, axis=1)
+
+
+def expected_size(n_frames: int, px: int = FRAME_PX) -> tuple[int, int]:
+    """(width, height) of a stitched row of `n_frames` captioned frames."""
+    return n_frames * px + (n_frames - 1) * GAP_PX, px + CAPTION_PX
+
+
+def with_caption(frame: np.ndarray, text: str, good: bool) -> np.ndarray:
+    """A caption strip under the frame: the sim time, and 'standing' in green when the env says so."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    strip = Image.new("RGB", (frame.shape[1], CAPTION_PX), "white")
+    draw = ImageDraw.Draw(strip)
+    draw.text((6, 3), text, fill=(30, 132, 73) if good else (60, 60, 60), font=ImageFont.load_default(size=14))
+    return np.concatenate([frame, np.asarray(strip)], axis=0)
+
+
+def to_frame(png: bytes, px: int = FRAME_PX) -> np.ndarray:
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(png)).convert("RGB")
+    return np.asarray(img.resize((px, round(px * img.height / img.width)), Image.Resampling.LANCZOS))
+
+
+def shown_path(path: Path) -> str:
+    """Repository-relative when inside it: the sidecar is committed next to the README."""
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# -- one trial on a SimCore (sim thread, or no thread at all) -----------------------------------------------------
+def sample(core) -> dict:
+    """The env's own standing test (`FallRecoveryEnv.standing`) and what it is made of, at the current step."""
+    s = core.env.snapshot
+    return {
+        "abs_t": core.t,
+        "base_height": round(float(s.base_height[0]), 4),
+        "uprightness": round(float(s.uprightness[0]), 4),
+        "standing": bool(core.env.standing()[0]),
+        "qpos": core.qpos,
+        "unstable_count": core.env.unstable_count,
+    }
+
+
+def start_trial(core, posture: str, seed: int) -> dict:
+    core.set_controller(CONTROLLER)
+    core.set_preset(posture, seed=seed)
+    return sample(core)
+
+
+def step_like_the_loop(core) -> None:
+    """core.step() as SimLoop runs it: an unstable step resets the robot to standing (SimLoop._recover).
+    Mirrored so the pre-check stays identical to the viewer even then; the sidecar flags such a trial."""
+    from .sim_core import SimUnstable
+
+    try:
+        core.step()
+    except SimUnstable:
+        core.reset()
+
+
+def run_trial(core, posture: str, seed: int, steps: list[int]) -> list[dict]:
+    """The cheap pre-check: the same calls the viewer's sim thread makes, without the loop or a browser."""
+    start = start_trial(core, posture, seed)
+    out = []
+    for n in steps:
+        for _ in range(n):
+            step_like_the_loop(core)
+        out.append(with_trial_time(sample(core), start))
+    return out
+
+
+def with_trial_time(state: dict, start: dict) -> dict:
+    """Time since the preset, and whether the robot was reset as unstable since then."""
+    state["t"] = round(state["abs_t"] - start["abs_t"], 4)
+    state["unstable"] = state["unstable_count"] != start["unstable_count"]
+    return state
+
+
+def trial_succeeded(states: list[dict]) -> bool:
+    """Standing (FallRecoveryEnv.standing) in the last frame, with no unstable reset on the way."""
+    return bool(states[-1]["standing"]) and not any(st["unstable"] for st in states)
+
+
+def find_seed(core, posture: str, seed: int, tries: int, steps: list[int]) -> tuple[int, int, list[dict]]:
+    """First seed in seed..seed+tries-1 whose trial stands at the last frame; else `seed` itself."""
+    first: list[dict] = []
+    for k in range(max(tries, 1)):
+        states = run_trial(core, posture, seed + k, steps)
+        first = first or states
+        if trial_succeeded(states):
+            return seed + k, k + 1, states
+    return seed, max(tries, 1), first
+
+
+# -- the viewer side ----------------------------------------------------------------------------------------------
+def in_sim(sim, fn: Callable, timeout: float = 300.0):
+    """Run fn on the sim thread (the only one that may touch MuJoCo state) and hand back its result."""
+    box: queue.Queue = queue.Queue()
+
+    def call() -> None:
+        try:
+            box.put((True, fn()))
+        except BaseException as e:  # re-raised on our side: a failed preset must stop the tool
+            box.put((False, e))
+
+    sim.submit(call)
+    ok, value = box.get(timeout=timeout)
+    if not ok:
+        raise value
+    return value
+
+
+class FrameCounter:
+    """A GUI element carrying how many frames the sim thread has sent. Set by a listener that runs after the
+    scene's (listeners run in order) over the one websocket, so once the page shows count k it also holds the
+    robot pose of frame k. Sim time cannot serve as this token: a new trial's t = 0 can equal the last one's."""
+
+    def __init__(self, app):
+        self.count = 0
+        self.html = app.server.gui.add_html(self._html())
+        app.sim.listeners.append(self._on_frame)
+
+    def _html(self) -> str:
+        return f"<div data-frame-count='{self.count}'></div>"
+
+    def _on_frame(self, frame) -> None:  # sim thread
+        self.count += 1
+        self.html.content = self._html()
+
+
+def wait_for_frame(page, count: int, timeout: float = 120.0) -> None:
+    """Wait until the page holds frame `count`; two more animation frames and the canvas has drawn it."""
+    end = time.time() + timeout
+    while page.evaluate(FRAME_COUNT_JS) < count:
+        if time.time() > end:
+            raise TimeoutError(f"the page never received frame {count}")
+        time.sleep(0.1)
+    page.evaluate(TWO_FRAMES_JS)
+
+
+def advance(sim, core, counter: FrameCounter, n: int) -> dict:
+    """n presses of the Step button (sim thread), then the state there and the first frame that shows it."""
+    for _ in range(n):
+        sim.step_once()
+    return {**sample(core), "frame": counter.count + 1}
+
+
+def record_posture(app, page, counter: FrameCounter, posture: str, seed: int,
+                   steps: list[int]) -> tuple[list[bytes], list[dict], dict]:
+    """Preset (paused) -> step to each time -> screenshot the canvas centre once the page has drawn it."""
+    sim, core = app.sim, app.core
+
+    def prepare() -> dict:
+        sim.set_paused(True)  # before the preset, so the loop never steps between the two
+        return start_trial(core, posture, seed)
+
+    start = in_sim(sim, prepare)
+    box = crop_box(page.locator("canvas").first.bounding_box())
+    shots, states = [], []
+    for n in steps:
+        state = in_sim(sim, lambda n=n: advance(sim, core, counter, n))
+        wait_for_frame(page, state["frame"])
+        # page.screenshot with a clip: an element screenshot waits for a "stable" canvas, which never comes.
+        shots.append(page.screenshot(clip=box))
+        states.append(with_trial_time(state, start))
+    return shots, states, start
+
+
+def open_page(pw, url: str):
+    browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    page = browser.new_page(viewport=VIEWPORT)
+    page.goto(url)
+    page.wait_for_selector(".fr-status", timeout=90000)
+    page.wait_for_selector("canvas", timeout=90000)
+    time.sleep(2.0)  # the first meshes and the notification arrive just after the panel
+    if not page.evaluate(HIDE_OVERLAYS_JS):
+        raise RuntimeError("could not find the floating control panel to hide it")
+    return browser, page
+
+
+# -- outputs ------------------------------------------------------------------------------------------------------
+def write_png(path: Path, shots: list[bytes], states: list[dict], px: int) -> None:
+    from PIL import Image
+
+    frames = []
+    for png, st in zip(shots, states, strict=True):
+        text = f"t = {st['t']:g} s" + ("  standing" if st["standing"] else "")
+        frames.append(with_caption(to_frame(png, px), text, st["standing"]))
+    Image.fromarray(stitch(frames)).save(path, optimize=True)
+
+
+def compare(viewer: list[dict], precheck: list[dict]) -> dict:
+    """Did the viewer run reproduce the pre-check? Same code path, so it should be bit-identical."""
+    diff = max(float(np.abs(a["qpos"] - b["qpos"]).max()) for a, b in zip(viewer, precheck, strict=True))
+    flags = [[(a["standing"], a["unstable"]) for a in run] for run in (viewer, precheck)]
+    return {"max_abs_qpos_diff": diff, "identical": diff == 0.0, "same_standing_flags": flags[0] == flags[1]}
+
+
+def sidecar(args, posture: str, search: tuple[int, int, list[dict]], states: list[dict], start: dict,
+            robot) -> dict:
+    seed, tried, precheck = search
+    return {
+        "checkpoint": shown_path(args.checkpoint_path),
+        "checkpoint_sha256": file_sha256(args.checkpoint_path),
+        "controller": CONTROLLER,
+        "posture": posture,
+        "seed": seed,
+        "seed_search": {"first_seed": args.seed, "seeds_tried": tried, "found": trial_succeeded(precheck)}
+        if args.find_success else None,
+        "image": f"getup_{posture}.png",
+        "times": [st["t"] for st in states],
+        "frames": [{k: st[k] for k in ("t", "base_height", "uprightness", "standing", "unstable")} for st in states],
+        "success": trial_succeeded(states),
+        "unstable_reset": any(st["unstable"] for st in states),
+        "standing_definition": {"base_height_min_m": robot.stand_base_height,
+                                "uprightness_min": robot.stand_uprightness,
+                                "source": "FallRecoveryEnv.standing"},
+        "start_qpos": [round(float(v), 6) for v in start["qpos"]],
+        "conditions": "viewer env (make_live_env): nominal physics, flat ground, no pushes, no timeouts",
+        "reproduces_precheck": compare(states, precheck),
+    }
+
+
+# -- main -----------------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", help="policy.pt file or run directory (default: assets/policy/policy.pt)")
+    p.add_argument("--postures", type=parse_list, default=list(POSTURES), help="comma-separated fallen postures")
+    p.add_argument("--times", type=parse_times, default=list(TIMES), help="sim times (s) of the frames")
+    p.add_argument("--seed", type=int, default=0, help="seed of the preset's pose draw")
+    p.add_argument("--find-success", type=int, default=0, metavar="N",
+                   help="try seeds seed..seed+N-1 without a browser first; keep the first that stands at the end")
+    p.add_argument("--frame-px", type=int, default=FRAME_PX)
+    p.add_argument("--out", type=Path, default=OUT)
+    return p
+
+
+def precheck_all(args) -> tuple[list[int], dict[str, tuple[int, int, list[dict]]]]:
+    """Frame steps and seeds per posture from a browser-less SimCore: cheap, and the reference the viewer run
+    must reproduce."""
+    from .sim_core import SimCore
+
+    core = SimCore(checkpoint=args.checkpoint_path)
+    try:
+        steps = step_counts(args.times, core.env.step_dt)
+        return steps, {p: find_seed(core, p, args.seed, args.find_success, steps) for p in args.postures}
+    finally:
+        core.close()
+
+
+def open_viewer(checkpoint: Path):
+    from .viewer import ViewerApp
+
+    app = ViewerApp(host="127.0.0.1", port=0, checkpoint=str(checkpoint))
+    in_sim(app.sim, lambda: app.sim.set_paused(True))  # nothing to watch yet: leave the cores to others
+    if app.core.policy is None or app.core.policy.source != str(checkpoint):  # the viewer fell back
+        app.close()
+        raise SystemExit(f"the viewer could not load {checkpoint}")
+    return app
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    from playwright.sync_api import sync_playwright
+
+    from .controllers import resolve_checkpoint
+    from .sim_core import DEFAULT_CHECKPOINT, PRESETS
+
+    unknown = [p for p in args.postures if p not in PRESETS]
+    if unknown:
+        raise SystemExit(f"unknown postures {unknown}; the viewer has {', '.join(PRESETS)}")
+    args.checkpoint_path = resolve_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT)
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    steps, chosen = precheck_all(args)
+    print(f"pre-check done in {time.perf_counter() - t0:.1f} s")
+    app = open_viewer(args.checkpoint_path)
+    counter = FrameCounter(app)
+    try:
+        with sync_playwright() as pw:
+            browser, page = open_page(pw, app.url)
+            for posture in args.postures:
+                t1 = time.perf_counter()
+                shots, states, start = record_posture(app, page, counter, posture, chosen[posture][0], steps)
+                write_png(args.out / f"getup_{posture}.png", shots, states, args.frame_px)
+                meta = sidecar(args, posture, chosen[posture], states, start, app.core.robot)
+                (args.out / f"getup_{posture}.json").write_text(json.dumps(meta, indent=2) + "\n")
+                print(f"{posture}: seed {meta['seed']}, standing at the end: {meta['success']}, "
+                      f"{time.perf_counter() - t1:.1f} s -> {args.out / f'getup_{posture}.png'}")
+            browser.close()
+    finally:
+        app.close()
+    print(f"total {time.perf_counter() - t0:.1f} s")
+
+
+if __name__ == "__main__":
+    main()

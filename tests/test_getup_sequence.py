@@ -1,0 +1,60 @@
+"""app/getup_sequence.py without a browser: the picture helpers, and that a seeded preset replays one trial
+exactly, which is what lets the browser-less pre-check stand in for the viewer run (the browser side is in
+tests/test_viewer_browser.py)."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+
+from fallrec.app import getup_sequence as gs
+
+
+def test_stitch_puts_frames_side_by_side_with_gaps():
+    frames = [np.full((5, w, 3), k, dtype=np.uint8) for k, w in enumerate((4, 3, 2))]
+    row = gs.stitch(frames, gap=2, background=255)
+    assert row.shape == (5, 4 + 2 + 3 + 2 + 2, 3)
+    assert (row[:, :4] == 0).all() and (row[:, 4:6] == 255).all() and (row[:, 6:9] == 1).all()
+    assert (row[:, -2:] == 2).all()
+    with pytest.raises(ValueError):
+        gs.stitch([np.zeros((5, 2, 3), np.uint8), np.zeros((6, 2, 3), np.uint8)])
+
+
+def test_captioned_row_has_the_expected_size():
+    frame = np.zeros((gs.FRAME_PX, gs.FRAME_PX, 3), dtype=np.uint8)
+    row = gs.stitch([gs.with_caption(frame, "t = 0 s", False), gs.with_caption(frame, "t = 1 s  standing", True)])
+    assert (row.shape[1], row.shape[0]) == gs.expected_size(2)
+
+
+def test_times_steps_and_crop():
+    assert gs.parse_times("0, 1,2.5") == [0.0, 1.0, 2.5]
+    for bad in ("", "1,1", "2,1", "-1,2"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            gs.parse_times(bad)
+    assert gs.step_counts([0.0, 1.0, 2.5], 0.02) == [0, 50, 75]
+    canvas = {"x": 10.0, "y": 0.0, "width": 800.0, "height": 600.0}
+    box = gs.crop_box(canvas, fraction=0.5, centre_y=0.9)  # pushed back inside the canvas
+    assert box["width"] == box["height"] == 300.0 and box["x"] == 10.0 + 250.0 and box["y"] == 300.0
+
+
+@pytest.fixture(scope="module")
+def core():
+    from fallrec.app.sim_core import SimCore
+
+    c = SimCore()  # an untrained "MoE policy": its trials are as deterministic as a trained one's
+    yield c
+    c.close()
+
+
+def test_seeded_preset_replays_the_trial_exactly(core):
+    steps = [0, 10, 10]
+    first = gs.run_trial(core, "prone", 3, steps)
+    gs.run_trial(core, "supine", 0, steps)  # whatever ran in between (the viewer's env has a past)
+    again = gs.run_trial(core, "prone", 3, steps)
+    for a, b in zip(first, again, strict=True):
+        np.testing.assert_array_equal(a["qpos"], b["qpos"])
+    assert np.abs(first[-1]["qpos"] - first[0]["qpos"]).max() > 1e-3  # it did move
+    starts = [gs.run_trial(core, "prone", s, [0])[0]["qpos"] for s in range(4)]
+    assert any(np.abs(s - starts[0]).max() > 1e-6 for s in starts[1:]), "the seed does not choose the pose"
