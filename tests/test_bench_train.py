@@ -181,7 +181,7 @@ def test_a_failing_compile_falls_back_to_the_eager_update(monkeypatch):
     alg = filled_ppo(num_envs=8, steps=4, torch_compile=True)
     with pytest.warns(UserWarning, match="torch.compile failed"):
         losses = alg.update()
-    assert alg._head_fn == alg.actor.mlp.forward_all and losses["l2c2_policy"] > 0
+    assert alg._networks_fn == alg._networks and losses["l2c2_policy"] > 0
 
 
 def test_speed_knobs_are_not_part_of_a_runs_identity_and_older_configs_read_as_full_l2c2():

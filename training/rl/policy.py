@@ -202,10 +202,12 @@ class PolicyHead(nn.Module):
         self.experts = experts_cls(cfg.num_experts, expert_in, cfg.expert_hidden, num_actions)
         self.experts.scale_output_layer(0.01)
 
-    def forward_all(self, obs: torch.Tensor) -> HeadOutput:
+    def forward_all(self, obs: torch.Tensor, estimator_grad_rows: int | None = None) -> HeadOutput:
+        """`estimator_grad_rows` = k: the caller differentiates only the first k height estimates (PPO's L2C2 rows
+        follow them), so the others are computed without autograd and the estimator's backward is k rows, not B."""
         cfg = self.cfg
         history = obs.view(obs.shape[0], cfg.history_len, cfg.proprio_dim)
-        height = self.estimator(obs) if self.estimator is not None else None
+        height = self._height(obs, estimator_grad_rows)
         # The estimate is detached: f_psi is trained only by its MSE (eq. 3), PPO sees it as an input.
         h_in = [height.detach().unsqueeze(-1).to(obs.dtype)] if height is not None else []
         policy_in = torch.cat([*h_in, obs], dim=-1)
@@ -217,6 +219,16 @@ class PolicyHead(nn.Module):
         expert_actions = self.experts(policy_in).float()  # (E, B, A)
         actions = torch.einsum("be,eba->ba", weights, expert_actions)  # eq. 5
         return HeadOutput(actions, weights, height)
+
+    def _height(self, obs: torch.Tensor, grad_rows: int | None) -> torch.Tensor | None:
+        """(B,) estimates; autograd records only the first `grad_rows` (two matmuls, so the backward is smaller)."""
+        if self.estimator is None:
+            return None
+        if grad_rows is None or grad_rows >= obs.shape[0] or not torch.is_grad_enabled():
+            return self.estimator(obs)
+        with torch.no_grad():
+            rest = self.estimator(obs[grad_rows:])
+        return torch.cat([self.estimator(obs[:grad_rows]), rest])
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.forward_all(obs).actions

@@ -55,6 +55,28 @@ def _l2c2_sum(out: torch.Tensor, out_interp: torch.Tensor, valid: torch.Tensor) 
     return (sq * valid.float()).sum()
 
 
+def update_normalization(model: MLPModel, obs: TensorDict) -> None:
+    """`model.update_normalization(obs)` (rsl_rl's EmpiricalNormalization.update, single process) with the batch
+    variance as the two-pass mean of squared deviations instead of torch.var: the same statistics up to rounding.
+    On the cpu preset's 12288 x 540 rollout torch.var's dim-0 reduction took ~50 ms (~4 % of an update), this ~7.
+    Multi-GPU, and a normalizer that no longer learns (eval, `until` reached), take the library's own path."""
+    norm = model.obs_normalizer
+    if (not model.obs_normalization or torch.distributed.is_initialized() or not norm.training
+            or (norm.until is not None and norm.count >= norm.until)):
+        model.update_normalization(obs)
+        return
+    groups = model.obs_groups
+    x = obs[groups[0]] if len(groups) == 1 else torch.cat([obs[group] for group in groups], dim=-1)
+    mean_x = x.mean(dim=0, keepdim=True)
+    var_x = (x - mean_x).square_().mean(dim=0, keepdim=True)
+    norm.count += x.shape[0]
+    rate = x.shape[0] / norm.count
+    delta_mean = mean_x - norm._mean
+    norm._mean += rate * delta_mean
+    norm._var += rate * (var_x - norm._var + delta_mean * (mean_x - norm._mean))
+    norm._std = torch.sqrt(norm._var)
+
+
 class MoEPPO(PPO):
     actor: MoEActorModel
     critic: MLPModel
@@ -99,14 +121,12 @@ class MoEPPO(PPO):
         est_params = self.actor.estimator_parameters()
         self.estimator_optimizer = torch.optim.Adam(est_params, lr=cfg.estimator_lr, fused=True) if est_params else None
         self.gate_usage: torch.Tensor | None = None  # (E,) mean gate weights over the last update
-        # The networks as the update calls them: eager, or torch.compile'd (AlgoCfg.torch_compile). act() and
-        # checkpoints always use the modules themselves.
-        self._head_fn: Callable[[torch.Tensor], HeadOutput] = self.actor.mlp.forward_all
-        self._value_fn: Callable[[torch.Tensor], torch.Tensor] = self.critic.mlp
+        # The networks as the update calls them (`_networks`): eager, or torch.compile'd (AlgoCfg.torch_compile).
+        # act() and checkpoints always use the modules themselves.
+        self._networks_fn: Callable[..., tuple[HeadOutput, torch.Tensor]] = self._networks
         self._compile_unproven = cfg.torch_compile  # True until a compiled mini-batch step has gone through
         if cfg.torch_compile:
-            self._head_fn = torch.compile(self.actor.mlp.forward_all)
-            self._value_fn = torch.compile(self.critic.mlp)
+            self._networks_fn = torch.compile(self._networks)
 
     @classmethod
     def build(
@@ -154,7 +174,6 @@ class MoEPPO(PPO):
         next_idx = (indices + n_envs).clamp(max=total - 1)
         next_valid = (st.dones.flatten(0, 1).squeeze(-1)[indices] == 0) & (indices < total - n_envs)
         all_obs = st.observations.flatten(0, 1)
-        obs = all_obs[indices]
 
         def take(t: torch.Tensor) -> torch.Tensor:
             return t.flatten(0, 1)[indices]
@@ -162,16 +181,20 @@ class MoEPPO(PPO):
         actions, values, returns = take(st.actions), take(st.values), take(st.returns)
         old_log_prob, advantages = take(st.actions_log_prob), take(st.advantages)
         old_params = tuple(take(p) for p in st.distribution_params)  # type: ignore[union-attr]
+        # Normalized once in storage order, then gathered: every row and its L2C2 partner read the same table
+        # (normalizing is per row, so this equals normalizing the gathered rows).
         with torch.no_grad():
-            actor_in, critic_in = self.actor.get_latent(obs), self.critic.get_latent(obs)
-            next_actor = next_critic = None
-            if num_l2c2:  # the first M positions of every mini-batch, in mini-batch order
-                first = torch.arange(self.num_mini_batches, device=self.device)[:, None] * mb_size
-                next_obs = all_obs[next_idx[(first + torch.arange(num_l2c2, device=self.device)).reshape(-1)]]
-                next_actor, next_critic = self.actor.get_latent(next_obs), self.critic.get_latent(next_obs)
+            actor_all, critic_all = self.actor.get_latent(all_obs), self.critic.get_latent(all_obs)
+        actor_in, critic_in = actor_all[indices], critic_all[indices]
+        next_actor = next_critic = None
+        if num_l2c2:  # the first M positions of every mini-batch, in mini-batch order
+            first = torch.arange(self.num_mini_batches, device=self.device)[:, None] * mb_size
+            next_rows = next_idx[(first + torch.arange(num_l2c2, device=self.device)).reshape(-1)]
+            next_actor, next_critic = actor_all[next_rows], critic_all[next_rows]
         # MoEActorModel.forward's input to UprightScaledGaussian: projected gravity is the last 3 values of "policy"
-        upright = observed_uprightness(obs) if isinstance(self.actor.distribution, UprightScaledGaussian) else None
-        height = obs[HEIGHT_KEY].reshape(-1).float() if HEIGHT_KEY in obs.keys() else None
+        is_upright = isinstance(self.actor.distribution, UprightScaledGaussian)
+        upright = observed_uprightness(all_obs)[indices] if is_upright else None
+        height = all_obs[HEIGHT_KEY].reshape(-1).float()[indices] if HEIGHT_KEY in all_obs.keys() else None
         for _ in range(self.num_learning_epochs):
             for i in range(self.num_mini_batches):
                 rows, l2c2_rows = slice(i * mb_size, (i + 1) * mb_size), slice(i * num_l2c2, (i + 1) * num_l2c2)
@@ -232,6 +255,26 @@ class MoEPPO(PPO):
             value_loss = (batch.returns - values).pow(2).mean()
         return surrogate.mean(), value_loss
 
+    def _networks(
+        self,
+        actor_in: torch.Tensor,
+        critic_in: torch.Tensor,
+        next_actor: torch.Tensor | None = None,
+        next_critic: torch.Tensor | None = None,
+        u: torch.Tensor | None = None,
+    ) -> tuple[HeadOutput, torch.Tensor]:
+        """The actor's head and the critic's MLP (forward minus normalizer) on the normalized inputs of a mini-batch
+        of B rows; with `next_*` (M rows) on [s; s_hat], s_hat = interpolate_states(s[:M], s_next, u) (eq. 13).
+        The normalizer is affine per feature, so s_hat is the normalized interpolated observation. One function,
+        so that torch.compile fuses the interpolation into building the inputs. Only the first B height estimates
+        enter a loss (eq. 3), so the estimator's backward runs on those alone."""
+        b = actor_in.shape[0]
+        if next_actor is not None:
+            m = next_actor.shape[0]
+            actor_in = torch.cat([actor_in, aux_losses.interpolate_states(actor_in[:m], next_actor, u)])
+            critic_in = torch.cat([critic_in, aux_losses.interpolate_states(critic_in[:m], next_critic, u)])
+        return self.actor.mlp.forward_all(actor_in, estimator_grad_rows=b), self.critic.mlp(critic_in).float()
+
     def _losses(
         self, batch: RolloutStorage.Batch, inputs: ModelInputs, u: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, dict, HeadOutput]:
@@ -243,16 +286,13 @@ class MoEPPO(PPO):
         """
         cfg, terms = self.cfg, {}
         b = inputs.actor.shape[0]
-        actor_in, critic_in = inputs.actor, inputs.critic
         l2c2 = cfg.use_l2c2 and inputs.next_actor is not None
         if l2c2:
             m = inputs.next_actor.shape[0]
             u = torch.rand(m, device=self.device) if u is None else u
-            actor_hat = aux_losses.interpolate_states(actor_in[:m], inputs.next_actor, u)
-            critic_hat = aux_losses.interpolate_states(critic_in[:m], inputs.next_critic, u)
-            actor_in, critic_in = torch.cat([actor_in, actor_hat]), torch.cat([critic_in, critic_hat])
-        out = self._head_fn(actor_in)  # the actor's network on normalized inputs (forward minus normalizer)
-        values_all = self._value_fn(critic_in).float()
+            out, values_all = self._networks_fn(inputs.actor, inputs.critic, inputs.next_actor, inputs.next_critic, u)
+        else:
+            out, values_all = self._networks_fn(inputs.actor, inputs.critic)
         head = HeadOutput(*(t[:b] if t is not None else None for t in out))
         values = values_all[:b]
         self.actor.last_output = head
@@ -313,7 +353,7 @@ class MoEPPO(PPO):
             result = self._mini_batch_step(batch, inputs)
         except Exception as err:  # any compiler failure falls back to the eager path
             warnings.warn(f"torch.compile failed, the update runs eagerly: {type(err).__name__}: {err}", stacklevel=2)
-            self._head_fn, self._value_fn = self.actor.mlp.forward_all, self.critic.mlp
+            self._networks_fn = self._networks
             self.learning_rate = learning_rate
             for group in self.optimizer.param_groups:
                 group["lr"] = learning_rate
@@ -333,8 +373,8 @@ class MoEPPO(PPO):
                 gate_sum = usage if gate_sum is None else gate_sum + usage
 
         obs = self.storage.observations.flatten(0, 1)
-        self.actor.update_normalization(obs)
-        self.critic.update_normalization(obs)
+        update_normalization(self.actor, obs)
+        update_normalization(self.critic, obs)
         num_updates = self.num_learning_epochs * self.num_mini_batches
         self.gate_usage = gate_sum / num_updates if gate_sum is not None else None
         self.storage.clear()

@@ -1,0 +1,151 @@
+"""Issue 9: the cheaper PPO update (rollout normalized once, L2C2 interpolation inside the networks' call, the
+estimator's backward on the loss rows only, two-pass batch variance in the normalizer update) learns the same as
+a straightforward update: one `update()` against a reference written here from the method's definition."""
+
+from __future__ import annotations
+
+import copy
+from functools import partial
+
+import pytest
+import torch
+import torch.nn as nn
+from rsl_rl.storage import RolloutStorage
+from test_bench_train import filled_ppo
+
+from fallrec.training.rl import aux_losses as aux
+from fallrec.training.rl.policy import HeadOutput, PolicyCfg, PolicyHead, observed_uprightness
+from fallrec.training.rl.ppo import MoEPPO, update_normalization
+
+
+def reference_losses(alg: MoEPPO, batch, obs, next_obs, valid: torch.Tensor, u: torch.Tensor) -> tuple:
+    """Eq. 3, 7-9, 13 and PPO on one mini-batch, each network called on raw observations through its normalizer;
+    L2C2 on the first M = len(u) rows, s_hat interpolated between the raw observations in a second pass."""
+    cfg, terms, b, m = alg.cfg, {}, obs.batch_size[0], u.shape[0]
+    mean = alg.actor(obs)
+    head = alg.actor.last_output
+    alg.actor.distribution.upright = observed_uprightness(obs)
+    alg.actor.distribution.update(mean)
+    log_prob = alg.actor.get_output_log_prob(batch.actions)
+    values = alg.critic(obs).float()
+    terms["kl"] = torch.tensor(alg._adapt_learning_rate(batch, alg.actor.output_distribution_params))
+    terms["surrogate"], terms["value"] = alg._ppo_loss(batch, values, log_prob)
+    terms["entropy"] = alg.actor.output_entropy.mean()
+    loss = terms["surrogate"] + alg.value_loss_coef * terms["value"] - alg.entropy_coef * terms["entropy"]
+    terms["balance"] = aux.balance_loss(head.gate_weights)
+    terms["diversity"] = aux.diversity_loss(head.gate_weights)
+    loss = loss + cfg.lambda_balance * terms["balance"] + cfg.lambda_div * terms["diversity"]
+    s_hat = obs[:m].apply(partial(aux.interpolate_states, u=u), next_obs[:m])
+    count = valid.float().sum().clamp_min(1.0) * (m / b)  # M < B: the full-batch mean in expectation
+    sq_pi = (head.actions[:m] - alg.actor(s_hat)).square().sum(-1)
+    sq_v = (values[:m] - alg.critic(s_hat).float()).square().sum(-1)
+    terms["l2c2_policy"] = (sq_pi * valid[:m].float()).sum() / count
+    terms["l2c2_value"] = (sq_v * valid[:m].float()).sum() / count
+    loss = loss + cfg.lambda_pi * terms["l2c2_policy"] + cfg.lambda_v * terms["l2c2_value"]
+    terms["height_mse"] = (head.height - obs["height"].reshape(-1).float()).square().mean()
+    return loss + terms["height_mse"], terms
+
+
+def reference_update(alg: MoEPPO) -> dict[str, float]:
+    """rsl_rl's PPO update loop (one permutation, mini-batches of it every epoch), gathering raw observations per
+    mini-batch, the library's normalizer update at the end. Same random draws as MoEPPO.update."""
+    st = alg.storage
+    n_envs, total = st.num_envs, st.num_envs * st.num_transitions_per_env
+    mb = total // alg.num_mini_batches
+    obs_all = st.observations.flatten(0, 1)
+    dones = st.dones.flatten(0, 1).squeeze(-1)
+    flat = {k: getattr(st, k).flatten(0, 1) for k in ("actions", "values", "returns", "actions_log_prob", "advantages")}
+    old_params = [p.flatten(0, 1) for p in st.distribution_params]
+    indices = torch.randperm(alg.num_mini_batches * mb)
+    num_l2c2 = alg._l2c2_rows(mb)
+    params = (alg.actor.policy_parameters(), list(alg.critic.parameters()), alg.actor.estimator_parameters())
+    sums: dict[str, float] = {}
+    for _ in range(alg.num_learning_epochs):
+        for i in range(alg.num_mini_batches):
+            rows = indices[i * mb:(i + 1) * mb]
+            batch = RolloutStorage.Batch(
+                actions=flat["actions"][rows], values=flat["values"][rows], advantages=flat["advantages"][rows],
+                returns=flat["returns"][rows], old_actions_log_prob=flat["actions_log_prob"][rows],
+                old_distribution_params=tuple(p[rows] for p in old_params))
+            valid = (dones[rows] == 0) & (rows < total - n_envs)
+            next_obs = obs_all[(rows + n_envs).clamp(max=total - 1)]
+            u = torch.rand(num_l2c2)
+            loss, terms = reference_losses(alg, batch, obs_all[rows], next_obs, valid, u)
+            for opt in (alg.optimizer, alg.estimator_optimizer):
+                opt.zero_grad()
+            loss.backward()
+            for group in params:
+                nn.utils.clip_grad_norm_(group, alg.max_grad_norm)
+            alg.optimizer.step()
+            alg.estimator_optimizer.step()
+            for key, value in terms.items():
+                sums[key] = sums.get(key, 0.0) + float(value.detach())
+    alg.actor.update_normalization(obs_all)
+    alg.critic.update_normalization(obs_all)
+    return {key: value / (alg.num_learning_epochs * alg.num_mini_batches) for key, value in sums.items()}
+
+
+def _state(alg: MoEPPO) -> dict[str, torch.Tensor]:
+    return {**{f"actor.{k}": v for k, v in alg.actor.state_dict().items()},
+            **{f"critic.{k}": v for k, v in alg.critic.state_dict().items()}}
+
+
+@pytest.mark.parametrize("l2c2_fraction", [1.0, 0.25])
+def test_update_equals_the_reference_update(l2c2_fraction):
+    new, ref = filled_ppo(l2c2_fraction=l2c2_fraction), filled_ppo(l2c2_fraction=l2c2_fraction)  # identical
+    before = {k: v.clone() for k, v in _state(new).items()}
+    torch.manual_seed(1)
+    new_losses = new.update()
+    torch.manual_seed(1)
+    ref_losses = reference_update(ref)
+    assert new_losses.keys() == ref_losses.keys()
+    assert ref_losses["l2c2_policy"] > 1e-4 and ref_losses["kl"] > 1e-4  # nothing trivially zero
+    for key, value in ref_losses.items():
+        assert new_losses[key] == pytest.approx(value, rel=1e-5, abs=1e-7), key
+    assert new.learning_rate == ref.learning_rate
+    # Norm-wise: Adam divides by sqrt(v), so an element with a near-zero gradient turns rounding noise into a
+    # visible step (seen: 2 of 2e5 weights off by 2e-6, 4e-5 of that tensor's largest weight).
+    moved = 0
+    for key, value in _state(ref).items():
+        got, step = _state(new)[key].double(), (value - before[key]).double()
+        assert (got - value).norm() <= 1e-5 * value.double().norm(), key
+        assert (got - value).norm() <= 1e-4 * step.norm(), key  # the update itself, not only the sum
+        moved += bool(step.norm() > 0)
+    assert moved > len(before) // 2  # the update moved parameters and normalizer statistics
+
+
+def test_normalizer_update_equals_the_librarys():
+    alg = filled_ppo(num_envs=16, steps=4)
+    obs = alg.storage.observations.flatten(0, 1).apply(lambda x: 4.0 * x - 2.0)
+    for model in (alg.actor, alg.critic):
+        ref = copy.deepcopy(model)
+        for k in range(3):
+            batch = obs.apply(lambda x, k=k: x + k)  # the running mean moves, so every term of the rule counts
+            ref.update_normalization(batch)
+            update_normalization(model, batch)
+        for key, value in ref.obs_normalizer.state_dict().items():
+            torch.testing.assert_close(model.obs_normalizer.state_dict()[key], value, rtol=1e-6, atol=1e-6, msg=key)
+    frozen = copy.deepcopy(alg.actor)
+    frozen.obs_normalizer.eval()  # no learning in eval: the library's rule, untouched
+    state = {k: v.clone() for k, v in frozen.obs_normalizer.state_dict().items()}
+    update_normalization(frozen, obs)
+    assert all(torch.equal(v, state[k]) for k, v in frozen.obs_normalizer.state_dict().items())
+
+
+def test_estimator_grad_rows_change_only_which_rows_the_estimator_learns_from():
+    torch.manual_seed(0)
+    head = PolicyHead(PolicyCfg(num_experts=3, expert_hidden=(16, 8, 8), estimator_hidden=(16, 8)), 10)
+    obs, target = torch.randn(12, 540), torch.rand(5)
+
+    def grads(**kw) -> tuple[HeadOutput, list[torch.Tensor]]:
+        head.zero_grad()
+        out = head.forward_all(obs, **kw)
+        ((out.height[:5] - target).square().mean() + out.actions.square().sum()).backward()
+        return out, [p.grad.clone() for p in head.parameters()]
+
+    (full, g_full), (split, g_split) = grads(), grads(estimator_grad_rows=5)
+    for a, b in zip(full, split, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+    for a, b in zip(g_full, g_split, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    assert split.height.requires_grad
