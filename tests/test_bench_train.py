@@ -5,77 +5,17 @@ from __future__ import annotations
 
 import re
 import sys
-from functools import partial
 
 import pytest
 import torch
 from fake_env import fake_env_factory
+from ppo_reference import filled_ppo, reference_losses
 from rsl_rl.storage import RolloutStorage
-from tensordict import TensorDict
 
-from fallrec.training.rl import aux_losses as aux
 from fallrec.training.rl import bench_train
 from fallrec.training.rl.ppo import ModelInputs, MoEPPO
 from fallrec.training.rl.presets import get_preset
 from fallrec.training.rl.train import Trainer, _with_added_fields, preset_identity
-
-
-def filled_ppo(num_envs: int = 32, steps: int = 8, mini_batches: int = 2, **algo) -> MoEPPO:
-    """The cpu preset's networks after a rollout of random observations (consecutive states differ, some episodes
-    end), with a non-trivial observation normalizer, uprightness spread over the std-scaling range, O(1) actions
-    (the experts' output layer is initialised at 1/100) and parameters moved after the rollout (KL > 0)."""
-    torch.manual_seed(0)
-    preset = get_preset("cpu")
-    preset.algo.num_steps_per_env, preset.algo.num_mini_batches = steps, mini_batches
-    for key, value in {"l2c2_fraction": 1.0, **algo}.items():
-        setattr(preset.algo, key, value)
-
-    def observation() -> TensorDict:
-        policy = torch.randn(num_envs, 540)
-        policy[:, -1] = -torch.empty(num_envs).uniform_(0.3, 1.0)  # -g_z across UprightScaledGaussian's ramp
-        return TensorDict({"policy": policy, "critic": torch.randn(num_envs, 63),
-                           "height": torch.rand(num_envs, 1)}, [num_envs])
-
-    alg = MoEPPO.build(observation(), num_envs, 10, preset.policy, preset.algo, preset.critic_hidden)
-    alg.train_mode()
-    shifted = observation().apply(lambda x: 3.0 * x + 1.0)
-    alg.actor.update_normalization(shifted)
-    alg.critic.update_normalization(shifted)
-    with torch.no_grad():
-        alg.actor.mlp.experts.weights[-1].mul_(100.0)
-    with torch.inference_mode():
-        for _ in range(steps):
-            alg.act(observation())
-            alg.process_env_step(observation(), torch.randn(num_envs), torch.rand(num_envs) < 0.1, {})
-        alg.compute_returns(observation())
-    with torch.no_grad():
-        for p in alg.actor.parameters():
-            p.mul_(1.0 + 0.05 * torch.randn_like(p))
-    return alg
-
-
-def reference_losses(alg: MoEPPO, batch, obs: TensorDict, next_obs: TensorDict, valid, u) -> tuple:
-    """MoEPPO._losses before issue 9: actor and critic on the raw observations through their normalizers, L2C2 as
-    a second full actor and critic forward on s_hat interpolated between the raw observations."""
-    cfg, terms = alg.cfg, {}
-    alg.actor(obs, stochastic_output=True)
-    head = alg.actor.last_output
-    log_prob = alg.actor.get_output_log_prob(batch.actions)
-    values = alg.critic(obs).float()
-    terms["kl"] = torch.tensor(alg._adapt_learning_rate(batch, alg.actor.output_distribution_params))
-    terms["surrogate"], terms["value"] = alg._ppo_loss(batch, values, log_prob)
-    terms["entropy"] = alg.actor.output_entropy.mean()
-    loss = terms["surrogate"] + alg.value_loss_coef * terms["value"] - alg.entropy_coef * terms["entropy"]
-    terms["balance"] = aux.balance_loss(head.gate_weights)
-    terms["diversity"] = aux.diversity_loss(head.gate_weights)
-    loss = loss + cfg.lambda_balance * terms["balance"] + cfg.lambda_div * terms["diversity"]
-    s_hat = obs.apply(partial(aux.interpolate_states, u=u), next_obs)
-    mean_hat = alg.actor(s_hat)
-    terms["l2c2_policy"] = aux.masked_l2c2(head.actions, mean_hat, valid)
-    terms["l2c2_value"] = aux.masked_l2c2(values, alg.critic(s_hat), valid)
-    loss = loss + cfg.lambda_pi * terms["l2c2_policy"] + cfg.lambda_v * terms["l2c2_value"]
-    terms["height_mse"] = (head.height - obs["height"].reshape(-1).float()).square().mean()
-    return loss + terms["height_mse"], terms
 
 
 def loss_and_grads(alg: MoEPPO, fn) -> tuple[torch.Tensor, dict, list[torch.Tensor]]:

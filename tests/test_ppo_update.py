@@ -5,45 +5,15 @@ a straightforward update: one `update()` against a reference written here from t
 from __future__ import annotations
 
 import copy
-from functools import partial
 
 import pytest
 import torch
 import torch.nn as nn
+from ppo_reference import filled_ppo, reference_losses
 from rsl_rl.storage import RolloutStorage
-from test_bench_train import filled_ppo
 
-from fallrec.training.rl import aux_losses as aux
-from fallrec.training.rl.policy import HeadOutput, PolicyCfg, PolicyHead, observed_uprightness
+from fallrec.training.rl.policy import HeadOutput, PolicyCfg, PolicyHead
 from fallrec.training.rl.ppo import MoEPPO, update_normalization
-
-
-def reference_losses(alg: MoEPPO, batch, obs, next_obs, valid: torch.Tensor, u: torch.Tensor) -> tuple:
-    """Eq. 3, 7-9, 13 and PPO on one mini-batch, each network called on raw observations through its normalizer;
-    L2C2 on the first M = len(u) rows, s_hat interpolated between the raw observations in a second pass."""
-    cfg, terms, b, m = alg.cfg, {}, obs.batch_size[0], u.shape[0]
-    mean = alg.actor(obs)
-    head = alg.actor.last_output
-    alg.actor.distribution.upright = observed_uprightness(obs)
-    alg.actor.distribution.update(mean)
-    log_prob = alg.actor.get_output_log_prob(batch.actions)
-    values = alg.critic(obs).float()
-    terms["kl"] = torch.tensor(alg._adapt_learning_rate(batch, alg.actor.output_distribution_params))
-    terms["surrogate"], terms["value"] = alg._ppo_loss(batch, values, log_prob)
-    terms["entropy"] = alg.actor.output_entropy.mean()
-    loss = terms["surrogate"] + alg.value_loss_coef * terms["value"] - alg.entropy_coef * terms["entropy"]
-    terms["balance"] = aux.balance_loss(head.gate_weights)
-    terms["diversity"] = aux.diversity_loss(head.gate_weights)
-    loss = loss + cfg.lambda_balance * terms["balance"] + cfg.lambda_div * terms["diversity"]
-    s_hat = obs[:m].apply(partial(aux.interpolate_states, u=u), next_obs[:m])
-    count = valid.float().sum().clamp_min(1.0) * (m / b)  # M < B: the full-batch mean in expectation
-    sq_pi = (head.actions[:m] - alg.actor(s_hat)).square().sum(-1)
-    sq_v = (values[:m] - alg.critic(s_hat).float()).square().sum(-1)
-    terms["l2c2_policy"] = (sq_pi * valid[:m].float()).sum() / count
-    terms["l2c2_value"] = (sq_v * valid[:m].float()).sum() / count
-    loss = loss + cfg.lambda_pi * terms["l2c2_policy"] + cfg.lambda_v * terms["l2c2_value"]
-    terms["height_mse"] = (head.height - obs["height"].reshape(-1).float()).square().mean()
-    return loss + terms["height_mse"], terms
 
 
 def reference_update(alg: MoEPPO) -> dict[str, float]:
