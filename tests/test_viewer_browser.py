@@ -11,6 +11,8 @@ import io
 import json
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -189,7 +191,9 @@ def test_mouse_drag_pulls_the_robot_and_tabs_share_the_sim(viewer, page):
 
 
 def test_getup_sequence_writes_a_row_and_its_sidecar(tmp_path):
-    """The README get-up tool end to end (its own viewer and browser): one posture, two frames 0.2 s apart."""
+    """The README get-up tool end to end (its own viewer and browser): one posture, two frames 0.2 s apart. In a
+    process of its own, as a user runs it: this module's page fixture keeps a sync Playwright loop running, and a
+    second sync_playwright() inside it is refused."""
     _require_chromium()
     from PIL import Image
 
@@ -197,7 +201,8 @@ def test_getup_sequence_writes_a_row_and_its_sidecar(tmp_path):
 
     ckpt = _lively_checkpoint(tmp_path / "policy.pt")
     t0 = time.time()
-    gs.main(["--checkpoint", str(ckpt), "--postures", "left", "--times", "0,0.2", "--out", str(tmp_path)])
+    subprocess.run([sys.executable, "-m", "fallrec.app.getup_sequence", "--checkpoint", str(ckpt), "--postures", "left",
+                    "--times", "0,0.2", "--out", str(tmp_path)], check=True, timeout=300)
     print(f"getup sequence (1 posture, 2 frames) took {time.time() - t0:.1f} s")
     img = Image.open(tmp_path / "getup_left.png")
     w, h = gs.expected_size(2)
