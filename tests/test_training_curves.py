@@ -14,3 +14,28 @@ def test_curves_figure_from_a_run_directory(tmp_path):
     out = tmp_path / "curves.html"
     main([str(tmp_path), "--out", str(out)])
     assert out.stat().st_size > 1000 and "samples (millions)" in out.read_text()
+
+
+def test_curves_table_carries_a_run_to_a_machine_without_its_events(tmp_path):
+    """A handed-over run commits curves.csv, not its TensorBoard events: a resumed run on a fresh machine (new
+    events from iteration 6 on) still draws iterations 1-5 from the table, and newer events win."""
+    import shutil
+
+    old = tmp_path / "old"
+    w = SummaryWriter(str(old / "tb"))
+    for it in range(1, 6):
+        w.add_scalar("Train/unassisted_success", it / 100, it)
+        w.add_scalar("Policy/mean_std", 0.5, it)
+    w.close()
+    table = tmp_path / "run" / "curves.csv"
+    table.parent.mkdir()
+    main([str(old), "--out", str(tmp_path / "a.html"), "--csv", str(table)])
+    w = SummaryWriter(str(tmp_path / "run" / "tb"))
+    for it in range(5, 8):
+        w.add_scalar("Train/unassisted_success", 0.5, it)
+    w.close()
+    shutil.rmtree(old)
+    curves = read_curves(tmp_path / "run")
+    assert [(s, round(v, 6)) for s, v in curves["Train/unassisted_success"]] == [
+        (1, 0.01), (2, 0.02), (3, 0.03), (4, 0.04), (5, 0.5), (6, 0.5), (7, 0.5)]
+    assert [s for s, _ in curves["Policy/mean_std"]] == [1, 2, 3, 4, 5]
