@@ -287,7 +287,11 @@ def write_png(path: Path, shots: list[bytes], states: list[dict], px: int) -> No
     for png, st in zip(shots, states, strict=True):
         text = f"t = {st['t']:g} s" + ("  standing" if st["standing"] else "")
         frames.append(with_caption(to_frame(png, px), text, st["standing"]))
-    Image.fromarray(stitch(frames)).save(path, optimize=True)
+    # A 256-colour palette (octree, no dither) keeps the robot's orange and the captions' green at ~65 kB a row
+    # instead of ~380 kB; median cut at fewer colours washed the orange out.
+    row = Image.fromarray(stitch(frames)).quantize(colors=256, method=Image.Quantize.FASTOCTREE,
+                                                  dither=Image.Dither.NONE)
+    row.save(path, optimize=True)
 
 
 def compare(viewer: list[dict], precheck: list[dict]) -> dict:
