@@ -42,6 +42,12 @@ class SuccessWindow:
         self.count = self.successes = 0
         return self.last_rate
 
+    def state_dict(self) -> dict:
+        return {"count": self.count, "successes": self.successes, "last_rate": self.last_rate}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.count, self.successes, self.last_rate = state["count"], state["successes"], state["last_rate"]
+
 
 class AssistForceCurriculum:
     """Upward assistive force (fraction of body weight) applied while the torso is near vertical; scaled down
@@ -129,10 +135,8 @@ class ReverseCurriculum:
             self.depth = min(1.0, self.depth + self.cfg.depth_step)
 
     def state_dict(self) -> dict:
-        w = self.window
-        return {"depth": self.depth, "count": w.count, "successes": w.successes, "last_rate": w.last_rate}
+        return {"depth": self.depth, "window": self.window.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         self.depth = state["depth"]
-        self.window.count, self.window.successes, self.window.last_rate = (
-            state["count"], state["successes"], state["last_rate"])
+        self.window.load_state_dict(state["window"])

@@ -524,11 +524,10 @@ class FallRecoveryEnv(VecEnv):
         """Everything a resumed training run needs to continue the same curricula and random stream: the
         generator, the curricula, the adaptive sigma, the schedule's iteration and the unstable counter. The
         robots themselves restart their episodes on resume (at most one episode per robot is lost)."""
-        w = self.success_window
         return {
             "rng": self.rng.bit_generator.state,
             "posture_mean_height": self.posture_curriculum.mean_height.copy(),
-            "success_window": {"count": w.count, "successes": w.successes, "last_rate": w.last_rate},
+            "success_window": self.success_window.state_dict(),
             "assist_fraction": self.assist.fraction,
             "velocity_level": self.velocity_curriculum.level,
             "sigma": self.sigma.state_dict(),
@@ -540,9 +539,7 @@ class FallRecoveryEnv(VecEnv):
     def load_state_dict(self, state: dict) -> None:
         self.rng.bit_generator.state = state["rng"]
         self.posture_curriculum.mean_height[:] = state["posture_mean_height"]
-        w = state["success_window"]
-        self.success_window.count, self.success_window.successes = w["count"], w["successes"]
-        self.success_window.last_rate = w["last_rate"]
+        self.success_window.load_state_dict(state["success_window"])
         self.assist.fraction = state["assist_fraction"]
         self.velocity_curriculum.level = state["velocity_level"]
         self.sigma.load_state_dict(state["sigma"])
