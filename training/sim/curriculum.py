@@ -135,8 +135,8 @@ class ReverseCurriculum:
             self.depth = min(1.0, self.depth + self.cfg.depth_step)
 
     def state_dict(self) -> dict:
-        return {"depth": self.depth, "window": self.window.state_dict()}
+        return {"depth": self.depth, **self.window.state_dict()}  # flat, as the committed campaign checkpoint
 
     def load_state_dict(self, state: dict) -> None:
         self.depth = state["depth"]
-        self.window.load_state_dict(state["window"])
+        self.window.load_state_dict(state)
