@@ -129,6 +129,11 @@ def test_json_schema_report_and_figure(tmp_path, tiny_policy):
     assert hold["per_posture"]["supine"]["success"]["mean"] == 0.0
     assert hold["overall"]["expert_variance"]["mean"] is None and hold["expert_usage"] is None
     assert limp["all_trials"]["torque_safety"]["mean"] == pytest.approx(1.0)  # zero torque
+    # Outcomes: hold stands from "stand" at once and never from supine; limp starts standing, then falls.
+    assert hold["outcomes"]["per_posture"]["supine"]["never_stood"]["mean"] == 100.0
+    assert hold["outcomes"]["per_posture"]["stand"]["time_to_stand"]["mean"] == pytest.approx(0.02)
+    assert limp["outcomes"]["per_posture"]["stand"]["fell_after_standing"]["mean"] == 100.0
+    assert limp["outcomes"]["overall"]["time_to_stand_p50"] is None  # no successful trial to time
     usage = policy["expert_usage"]
     assert np.array(usage["mean_gate_weight"], dtype=float).shape == (2, 3, 3)
     assert np.array(usage["steps"]).sum() == 4 * 50  # 4 trials x 1 s at 50 Hz
@@ -137,6 +142,7 @@ def test_json_schema_report_and_figure(tmp_path, tiny_policy):
     assert "| hold (PD hold of the default pose) | 50.00±" in table3  # hold: stand yes, supine no
     assert "| limp (motors off, zero torque) | 0.00±" in table3
     assert "| hold | 100.00±0.00 | 0.00±0.00 | 50.00±" in md  # per posture: stand, supine, all
+    assert "| hold, supine | 0.00±0.00 | 100.00±0.00 | 0.00±0.00 | 0.00±0.00 | - |" in md.split("## Outcomes")[1]
     page = out["html"].read_text()
     assert page.startswith("<!DOCTYPE html>") and "Expert usage: tiny-untrained" in page
     assert "Stage III: supine (n=" in page and "Success per initial posture" in page

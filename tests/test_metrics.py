@@ -64,6 +64,22 @@ def test_window_end_ignores_falls_after_it():
     assert m.success(traj, CRIT, window_end=np.array([30, 50])).tolist() == [True, False]
 
 
+def test_outcomes_partition_the_trials_and_time_the_first_stand():
+    low = np.full(50, 0.2)
+    valid = np.ones((4, 50), bool)
+    valid[3, 40:] = False  # reset as unstable after standing
+    traj = make_traj(np.stack([RISE, RISE_THEN_FALL, low, RISE]), valid=valid)
+    out = m.trial_outcomes(traj, CRIT)
+    assert out["never_stood"].tolist() == [0, 0, 100, 0]
+    assert out["fell_after_standing"].tolist() == [0, 100, 0, 0]
+    assert out["unstable"].tolist() == [0, 0, 0, 100]
+    failed = out["never_stood"] + out["fell_after_standing"] + out["unstable"]
+    assert (failed + 100.0 * m.success(traj, CRIT) == 100.0).all()
+    first = int(np.argmax(RISE >= CRIT.stand_base_height))
+    assert out["time_to_stand"][0] == pytest.approx((first + 1) * DT)
+    assert np.isnan(out["time_to_stand"][2])
+
+
 def test_smoothness_of_quarter_period_sinusoid():
     # q_t = A sin(pi t / 2): second differences are -2 q_t -> 4 A^2 at odd t. T = 8 steps, interior t = 1..6
     # hold three odd t, so per joint 12 A^2, divided by the 8 executed actions = 1.5 A^2; two joints -> 3 A^2.

@@ -66,20 +66,52 @@ def after(index: np.ndarray, num_steps: int) -> np.ndarray:
     return (index[:, None] >= 0) & (t[None, :] > index[:, None])
 
 
+def _stand_then_fall(traj: Trajectory, crit: StandCriteria, window_end: np.ndarray | None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per trial within its window: first standing step (-1 if none), whether it was fallen at any later step,
+    and whether it ran to the window's end (not reset as unstable)."""
+    n, t = traj.base_height.shape
+    end = np.full(n, t) if window_end is None else np.asarray(window_end)
+    in_window = np.arange(t)[None, :] < end[:, None]
+    stood = standing(traj.base_height, traj.uprightness, crit) & traj.valid & in_window
+    t_stand = first_true(stood)
+    fell = ((traj.base_height < crit.fall_base_height) & after(t_stand, t) & in_window).any(axis=1)
+    ran_to_end = traj.valid[np.arange(n), np.clip(end - 1, 0, t - 1)]
+    return t_stand, fell, ran_to_end
+
+
 def success(traj: Trajectory, crit: StandCriteria, window_end: np.ndarray | None = None) -> np.ndarray:
     """S: reached standing and was never fallen afterwards, up to the end of the trial's window.
 
     The window is [0, window_end) steps (default: the whole episode; with pushes it ends at the first push
     so S measures the recovery from the initial fall). A trial the env ended early is a failure.
     """
-    n, t = traj.base_height.shape
-    end = np.full(n, t) if window_end is None else np.asarray(window_end)
-    in_window = np.arange(t)[None, :] < end[:, None]
-    stood = standing(traj.base_height, traj.uprightness, crit) & traj.valid & in_window
-    t_stand = first_true(stood)
-    fallen = (traj.base_height < crit.fall_base_height) & after(t_stand, t) & in_window
-    ran_to_end = traj.valid[np.arange(n), np.clip(end - 1, 0, t - 1)]
-    return (t_stand >= 0) & ~fallen.any(axis=1) & ran_to_end
+    t_stand, fell, ran_to_end = _stand_then_fall(traj, crit, window_end)
+    return (t_stand >= 0) & ~fell & ran_to_end
+
+
+# Why trials fail: with success these partition the trials (each in % of trials), plus the time of the first
+# stand (s, NaN for a trial that never stood), averaged over the successful trials in reports.
+OUTCOMES: dict[str, str] = {
+    "never_stood": "never stood (%)",
+    "fell_after_standing": "stood, then fell (%)",
+    "unstable": "unstable (%)",
+    "time_to_stand": "first stand (s)",
+}
+
+
+def trial_outcomes(traj: Trajectory, crit: StandCriteria, window_end: np.ndarray | None = None
+                   ) -> dict[str, np.ndarray]:
+    """Per trial: which way it failed (never stood / stood then fell / unstable, 100 or 0) and when it first
+    stood. Together with `success` the three failure kinds sum to 100 % for every trial."""
+    t_stand, fell, ran_to_end = _stand_then_fall(traj, crit, window_end)
+    stood = t_stand >= 0
+    return {
+        "never_stood": 100.0 * (~stood & ran_to_end),
+        "fell_after_standing": 100.0 * (stood & fell & ran_to_end),
+        "unstable": 100.0 * ~ran_to_end,
+        "time_to_stand": np.where(stood, (t_stand + 1) * traj.dt, np.nan),
+    }
 
 
 def feet_movement_cm2(feet_xy: np.ndarray, start: np.ndarray, valid: np.ndarray) -> np.ndarray:

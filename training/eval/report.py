@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .metrics import COLUMNS, bootstrap_mean, bootstrap_ratio
+from .metrics import COLUMNS, OUTCOMES, bootstrap_mean, bootstrap_ratio
 
 SCHEMA = "fallrec-eval/1"
 STAGES = (1, 2, 3)
@@ -21,7 +21,8 @@ STAGE_NAMES = {1: "Stage I", 2: "Stage II", 3: "Stage III"}
 MOTION_METRICS = tuple(k for k in COLUMNS if k != "success")
 # Number formats of the tables; S_m is in rad^2 per action (small), so it gets an exponent.
 FORMATS = {"success": ".2f", "feet_movement": ".4f", "smoothness": ".3e", "energy": ".3f",
-           "torque_safety": ".4f", "joint_range_safety": ".4f", "expert_variance": ".3f", "fraction": ".3f"}
+           "torque_safety": ".4f", "joint_range_safety": ".4f", "expert_variance": ".3f", "fraction": ".3f",
+           "seconds": ".2f"}
 
 
 @dataclass
@@ -68,6 +69,19 @@ def _population(per_trial: dict[str, np.ndarray], keep: np.ndarray, rng: np.rand
     return out
 
 
+def _outcomes(per_trial: dict[str, np.ndarray], keep: np.ndarray, rng: np.random.Generator,
+              n_resamples: int) -> dict:
+    """Failure kinds over all kept trials; first-stand time over the kept trials that succeeded."""
+    ok = keep & (per_trial["success"] > 0)
+    out = {k: bootstrap_mean(per_trial[k][keep], rng, n_resamples).as_dict()
+           for k in OUTCOMES if k != "time_to_stand"}
+    t = per_trial["time_to_stand"][ok]
+    out["time_to_stand"] = bootstrap_mean(t, rng, n_resamples).as_dict()
+    out["time_to_stand_p50"], out["time_to_stand_p90"] = (
+        (float(np.percentile(t, 50)), float(np.percentile(t, 90))) if t.size else (None, None))
+    return out
+
+
 def _all_trials(per_trial: dict[str, np.ndarray], rng: np.random.Generator, n_resamples: int) -> dict:
     return {k: bootstrap_mean(per_trial[k], rng, n_resamples).as_dict() for k in MOTION_METRICS}
 
@@ -86,6 +100,12 @@ def summarize(result: CheckpointResult, rng: np.random.Generator, n_resamples: i
         "pushes": None,
         "compute": result.compute,
     }
+    if "never_stood" in result.per_trial:
+        out["outcomes"] = {
+            "overall": _outcomes(result.per_trial, every, rng, n_resamples),
+            "per_posture": {p: _outcomes(result.per_trial, result.trial_posture == i, rng, n_resamples)
+                            for i, p in enumerate(result.postures)},
+        }
     if result.gate_sum is not None:
         mean = result.gate_sum / np.maximum(result.gate_steps, 1)[..., None]
         mean[result.gate_steps == 0] = np.nan
@@ -166,6 +186,13 @@ def _table3_rows(cks: list[dict], keys: list[str]) -> list[list[str]]:
     return rows
 
 
+def _first_stand(o: dict) -> str:
+    if o["time_to_stand_p50"] is None:
+        return "-"
+    return (f"{fmt(o['time_to_stand'], 'seconds')} "
+            f"({o['time_to_stand_p50']:.2f}, {o['time_to_stand_p90']:.2f})")
+
+
 def _rtf(compute: dict) -> str:
     rtf = compute.get("realtime_factor_per_robot")
     return "-" if rtf is None else f"{rtf:.2f}x"
@@ -190,6 +217,20 @@ def markdown(report: dict) -> str:
         rows = [[p, str(c["per_posture"][p]["trials"])] + [fmt(c["per_posture"][p][k], k) for k in keys]
                 for p in postures]
         out += [f"## {c['name']} per posture", "", _table(rows, ["Posture", "trials", *metric_headers]), ""]
+    explained = [c for c in cks if c.get("outcomes")]
+    if explained:
+        failures = ("never_stood", "fell_after_standing", "unstable")
+        rows = []
+        for c in explained:
+            for where, o, pop in [("all", c["outcomes"]["overall"], c["overall"])] + [
+                    (p, c["outcomes"]["per_posture"][p], c["per_posture"][p]) for p in postures]:
+                rows.append([f"{c['name']}, {where}", fmt(pop["success"], "success"),
+                             *[fmt(o[k], "success") for k in failures], _first_stand(o)])
+        out += ["## Outcomes", "",
+                "Every trial succeeds, never stands, stands and then falls (base below the fall height) or is "
+                "reset as unstable; first stand: mean ± s.e. (median, 90th percentile) over successful trials.",
+                "", _table(rows, ["Method, postures", "success (%)", *[OUTCOMES[k] for k in failures],
+                                  OUTCOMES["time_to_stand"]]), ""]
     pushed = [c for c in cks if c["pushes"] is not None]
     if pushed:
         rows = [[c["name"], str(c["pushes"]["applied"]), str(c["pushes"]["recovered"]),

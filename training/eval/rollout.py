@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from .config import BASELINES, EvalCfg, EvalError
-from .metrics import StandCriteria, Trajectory, standing, trial_metrics
+from .metrics import StandCriteria, Trajectory, standing, trial_metrics, trial_outcomes
 from .report import CheckpointResult, PushStats
 
 
@@ -330,8 +330,9 @@ def run_checkpoint(controller: Controller, cfg: EvalCfg, progress_factory=None) 
             rng = np.random.default_rng([cfg.seed, b, 1])
             tp = postures_all[offset:offset + n]
             traj, window_end, pushes = run_batch(env, controller, cfg, cfg.postures, tp, rng, advance, meter)
-            for k, v in trial_metrics(traj, crit, env.robot.torque_limit, env.robot.joint_range,
-                                      window_end).items():
+            measured = trial_metrics(traj, crit, env.robot.torque_limit, env.robot.joint_range, window_end)
+            measured.update(trial_outcomes(traj, crit, window_end))
+            for k, v in measured.items():
                 per_trial.setdefault(k, []).append(v)
             if traj.gate_weights is not None:
                 sums, counts = _gate_usage(traj, tp, len(cfg.postures), env.robot)
