@@ -209,6 +209,24 @@ def test_a_robot_that_stood_and_falls_ends_its_episode():
     assert not env.has_stood[1]  # the new episode has not stood yet
 
 
+def test_fall_penalty_is_charged_once_on_the_falling_step():
+    rewards = []
+    for penalty in (0.0, 10.0):
+        env = make_env(2, randomize=False)
+        env.cfg.termination.fall_penalty = penalty
+        env.reset_envs(np.arange(2), "stand")
+        env.step(torch.zeros(2, 10))
+        env.state[1, env._qpos] = env.pose_bank.sample("supine", env.rng)
+        _, reward, dones, _ = env.step(torch.zeros(2, 10))
+        assert dones.tolist() == [False, True]
+        rewards.append(reward)
+    assert rewards[0][1] - rewards[1][1] == pytest.approx(10.0, abs=1e-5)
+    assert rewards[0][0] == pytest.approx(rewards[1][0])  # the robot still standing pays nothing
+    env.cfg.termination.fall_penalty = -1.0
+    with pytest.raises(ValueError, match="fall_penalty"):
+        env.cfg.validate()
+
+
 def test_fall_termination_can_be_switched_off_and_spares_robots_that_never_stood():
     env = make_env(2, randomize=False)
     env.cfg.termination.fall_after_stand = False

@@ -19,8 +19,8 @@ import torch
 from fake_env import FakeFallEnv, fake_env_factory
 
 from fallrec.training.rl.policy_io import CheckpointError, load_policy, read_checkpoint
-from fallrec.training.rl.presets import ABLATIONS, VARIANTS, get_preset, preset_names, preset_to_dict
-from fallrec.training.rl.train import Trainer, env_cfg_from_overrides
+from fallrec.training.rl.presets import ABLATIONS, STAGES, VARIANTS, get_preset, preset_names, preset_to_dict
+from fallrec.training.rl.train import Trainer, build_parser, env_cfg_from_overrides, resolve_run_args
 
 TESTS_DIR = Path(__file__).resolve().parent
 PYTHON = sys.executable
@@ -260,6 +260,59 @@ def test_resume_rejects_mismatched_and_corrupt_checkpoints(tmp_path):
     latest.write_bytes(latest.read_bytes()[:1000])
     with pytest.raises(CheckpointError, match="corrupt or truncated"):
         Trainer(tiny_preset(), tmp_path, 8, 0, resume=True, env_factory=fake_env_factory)
+
+
+def test_init_from_continues_a_parent_checkpoint_under_a_stage(tmp_path):
+    parent_dir, child_dir = tmp_path / "parent", tmp_path / "child"
+    parent = Trainer(tiny_preset(), parent_dir, 16, 3, env_factory=fake_env_factory, export_on_finish=False)
+    parent.learn(2)
+    weights = {k: v.clone() for k, v in parent.alg.actor.state_dict().items()}
+    ckpt = parent_dir / "checkpoints" / "model_2.pt"
+    args = build_parser().parse_args(["--init-from", str(ckpt), "--stage", "polish", "--out", str(child_dir)])
+    preset, num_envs, seed = resolve_run_args(args)
+    assert (preset.name, num_envs, seed) == ("cpu+polish", 16, 3)
+    assert preset.policy == parent.preset.policy  # the parent's networks (from the checkpoint's run settings)
+    assert preset.algo.desired_kl == STAGES["polish"][1]["algo.desired_kl"]
+    assert preset.env_overrides["termination.fall_penalty"] == 10.0
+    child = Trainer(preset, child_dir, num_envs, seed, env_factory=fake_env_factory, export_on_finish=False,
+                    init_from=ckpt)
+    assert child.iteration == 2 and child.total_samples == parent.total_samples
+    assert child.alg.learning_rate == parent.alg.learning_rate
+    for k, v in child.alg.actor.state_dict().items():
+        torch.testing.assert_close(v, weights[k], msg=k)
+    assert child.alg.optimizer.state_dict()["state"], "optimizer moments were not carried over"
+    assert child.env_cfg.termination.fall_penalty == 10.0
+    child.learn(4)
+    config = json.loads((child_dir / "config.json").read_text())
+    assert config["init_from"]["iteration"] == 2 and config["init_from"]["preset"] == "cpu"
+    assert len(config["init_from"]["sha256"]) == 64
+    # The child is an ordinary run from here: --resume continues it and keeps its provenance.
+    args = build_parser().parse_args(["--resume", "--out", str(child_dir)])
+    preset, num_envs, seed = resolve_run_args(args)
+    resumed = Trainer(preset, child_dir, num_envs, seed, resume=True, env_factory=fake_env_factory,
+                      export_on_finish=False)
+    assert resumed.iteration == 4 and resumed.preset.name == "cpu+polish"
+    resumed.learn(6)
+    assert json.loads((child_dir / "config.json").read_text())["init_from"] == config["init_from"]
+
+
+def test_init_from_and_stage_reject_bad_input(tmp_path):
+    Trainer(tiny_preset(), tmp_path / "p", 8, 0, env_factory=fake_env_factory, export_on_finish=False).learn(2)
+    ckpt = str(tmp_path / "p" / "checkpoints" / "latest.pt")
+    out = ["--out", str(tmp_path / "c")]
+    with pytest.raises(ValueError, match="--stage continues a trained run"):
+        resolve_run_args(build_parser().parse_args(["--stage", "polish", *out]))
+    with pytest.raises(ValueError, match="unknown stage 'bogus'; valid stages: polish"):
+        resolve_run_args(build_parser().parse_args(["--init-from", ckpt, "--stage", "bogus", *out]))
+    with pytest.raises(ValueError, match="only --resume"):
+        resolve_run_args(build_parser().parse_args(["--init-from", ckpt, "--resume", *out]))
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        resolve_run_args(build_parser().parse_args(["--init-from", str(tmp_path / "nope.pt"), *out]))
+    other = tiny_preset()
+    other.policy.num_experts = 4  # other networks than the parent's: named, nothing written
+    with pytest.raises(CheckpointError, match="actor"):
+        Trainer(other, tmp_path / "c", 8, 0, env_factory=fake_env_factory, init_from=ckpt)
+    assert not (tmp_path / "c" / "checkpoints" / "latest.pt").exists()
 
 
 KILL_SCRIPT = textwrap.dedent("""

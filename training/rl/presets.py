@@ -108,6 +108,15 @@ ROUTES: dict[str, tuple[str, dict[str, Any]]] = {
                 {"env.getup_starts.fraction": 0.3, "env.curriculum.assist_force": False}),
 }
 VARIANTS = {**ABLATIONS, **ROUTES}
+# Stages continue a trained run with changed settings from one of its checkpoints
+# (`fallrec-train --init-from CHECKPOINT --stage NAME`); the new run's preset is the parent's plus these.
+STAGES: dict[str, tuple[str, dict[str, Any]]] = {
+    # Why: the campaign's policy gets up but then falls back in 15-20 % of trials (fallrec-eval's outcomes), and
+    # about half of its training episodes end that way. A fall after standing costs ~1 s of standing reward on
+    # top of what it forgoes, and half-size policy steps with a smaller entropy bonus let it settle.
+    "polish": ("for a run that already gets up: a fall after standing costs 10, desired KL 0.005, entropy 0.0025",
+               {"env.termination.fall_penalty": 10.0, "algo.desired_kl": 0.005, "algo.entropy_coef": 0.0025}),
+}
 
 
 def apply_overrides(preset: Preset, overrides: dict[str, Any]) -> None:
@@ -144,6 +153,16 @@ def get_preset(name: str) -> Preset:
     return preset
 
 
+def staged_preset(parent: Preset, stage: str) -> Preset:
+    """The parent run's preset with a stage's overrides, named '<parent>+<stage>'."""
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; valid stages: {', '.join(STAGES)}")
+    preset = preset_from_dict(preset_to_dict(parent))
+    apply_overrides(preset, STAGES[stage][1])
+    preset.name = f"{parent.name}+{stage}"
+    return preset
+
+
 def preset_to_dict(preset: Preset) -> dict[str, Any]:
     return dataclasses.asdict(preset)
 
@@ -159,4 +178,6 @@ def preset_from_dict(data: dict[str, Any]) -> Preset:
 def describe_presets() -> str:
     lines = ["paper: Table II (4096 envs, 6 experts 512-256-128)", "cpu: same method sized for 2 CPU cores"]
     lines += [f"{n}: {d} (on cpu; '<base>/{n}' for another base)" for n, (d, _) in VARIANTS.items()]
+    lines += ["", "stages (--init-from CHECKPOINT --stage NAME):"]
+    lines += [f"{n}: {d}" for n, (d, _) in STAGES.items()]
     return "\n".join(lines)

@@ -46,7 +46,14 @@ from fallrec.training.rl.policy_io import (
     save_policy,
 )
 from fallrec.training.rl.ppo import MoEPPO
-from fallrec.training.rl.presets import Preset, describe_presets, get_preset, preset_from_dict, preset_to_dict
+from fallrec.training.rl.presets import (
+    Preset,
+    describe_presets,
+    get_preset,
+    preset_from_dict,
+    preset_to_dict,
+    staged_preset,
+)
 
 # Checkpoints before the env had state_dict() stored these env objects (curricula, sigma) pickled whole.
 LEGACY_CURRICULUM_ATTRS = ("posture_curriculum", "success_window", "assist", "velocity_curriculum", "sigma")
@@ -192,6 +199,7 @@ class Trainer:
         distributed: Distributed | None = None,
         console: Console | None = None,
         export_on_finish: bool = True,
+        init_from: str | os.PathLike | None = None,
     ) -> None:
         self.export_on_finish = export_on_finish
         self.preset, self.num_envs, self.seed, self.device = preset, num_envs, seed, device
@@ -199,6 +207,8 @@ class Trainer:
         self.out = Path(out_dir)
         self.ckpt_dir = self.out / "checkpoints"
         self.console = console or Console(stderr=False)
+        # A run started from another run's checkpoint (--init-from): provenance, kept in config.json.
+        self.init_from = None if init_from is None else {"checkpoint": str(init_from)}
         identity = preset_identity(preset)
         self.run_config = {
             "preset": identity,
@@ -224,6 +234,8 @@ class Trainer:
         self.stats = EpisodeStats(num_envs, device)
         if resume:
             self._load_latest()
+        elif self.init_from is not None:
+            self._start_from(Path(self.init_from["checkpoint"]))
         if self.dist.enabled:
             self.alg.broadcast_parameters()
         self.writer = None
@@ -244,6 +256,7 @@ class Trainer:
             mismatch = _diff(_with_added_fields(saved.get("run", {})), self.run_config)
             if mismatch:
                 raise CheckpointError(f"{config_path}: the run was started with different settings: {mismatch}")
+            self.init_from = saved.get("init_from")
             return
         if (self.ckpt_dir / "latest.pt").exists():
             raise FileExistsError(f"{self.out} already holds a run; pass --resume or choose another --out")
@@ -254,6 +267,8 @@ class Trainer:
         env_cfg = dataclasses.asdict(self.env_cfg)
         data = {"run": self.run_config, "save_interval": self.preset.save_interval, "preset_name": self.preset.name,
                 "env": env_cfg, "torch": torch.__version__}
+        if self.init_from is not None:
+            data["init_from"] = self.init_from
         tmp = self.out / ".config.json.tmp"
         tmp.write_text(json.dumps(data, indent=2, default=str))
         os.replace(tmp, self.out / "config.json")
@@ -283,12 +298,27 @@ class Trainer:
     def _load_latest(self) -> None:
         path = self.ckpt_dir / "latest.pt"
         if not path.exists() and self.ckpt_dir.is_dir() and not any(self.ckpt_dir.glob("model_*.pt")):
+            if self.init_from is not None:  # a run started --init-from, killed before its first checkpoint
+                self._start_from(Path(self.init_from["checkpoint"]))
+                return
             self.console.print(f"{path}: no checkpoint yet (killed before iteration K), starting from 0")
             return
         data = read_checkpoint(path, TRAIN_FORMAT, map_location=self.device)
         mismatch = _diff(_with_added_fields(data.get("run", {})), self.run_config)
         if mismatch:
             raise CheckpointError(f"{path}: checkpoint is from a different run configuration: {mismatch}")
+        self._restore(data, path)
+
+    def _start_from(self, path: Path) -> None:
+        """Continue another run's checkpoint under this run's settings: the same networks (architecture must
+        match), optimizer, normalizers, learning rate, counters, random streams and env curricula."""
+        data = read_checkpoint(path, TRAIN_FORMAT, map_location=self.device)
+        self._restore(data, path)
+        self.init_from.update(iteration=self.iteration, total_samples=self.total_samples,
+                              sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
+                              preset=data.get("run", {}).get("preset", {}).get("name"))
+
+    def _restore(self, data: dict, path: Path) -> None:
         alg_state = data["alg"]
         load_state_checked(self.alg.actor, alg_state["actor_state_dict"], f"{path} (actor)")
         load_state_checked(self.alg.critic, alg_state["critic_state_dict"], f"{path} (critic)")
@@ -498,6 +528,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=None, help="seed, default 0; rank r uses seed + r")
     parser.add_argument("--out", required=True, help="run directory, e.g. runs/NAME")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/latest.pt")
+    parser.add_argument("--init-from", metavar="CHECKPOINT", default=None,
+                        help="start a new run in --out from another run's training checkpoint (model_<it>.pt or "
+                             "latest.pt): its networks, optimizer, normalizers, curricula, counters and random "
+                             "state, under its preset (or --preset, same networks) plus --stage")
+    parser.add_argument("--stage", default=None,
+                        help="with --init-from: the settings to continue under (listed below), e.g. polish")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="learner device (env stays on CPU)")
     parser.add_argument("--save-interval", type=int, default=None, help="checkpoint every K iterations")
     parser.add_argument("--threads", type=int, default=None,
@@ -511,8 +547,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 def resolve_run_args(args: argparse.Namespace) -> tuple[Preset, int, int]:
     """Preset, envs per process and seed. A resumed run takes them from its config.json; explicit flags that
-    disagree with it are an error (CheckpointError naming the field)."""
+    disagree with it are an error (CheckpointError naming the field). A run started --init-from takes them from
+    the parent checkpoint unless given, and applies --stage."""
     config_path = Path(args.out) / "config.json"
+    if args.stage is not None and args.init_from is None:
+        raise ValueError("--stage continues a trained run: pass --init-from CHECKPOINT")
+    if args.init_from is not None:
+        if args.resume:
+            raise ValueError("--init-from starts a new run; to continue it later pass only --resume")
+        parent = read_checkpoint(args.init_from, TRAIN_FORMAT).get("run", {})
+        if "preset" not in parent:
+            raise CheckpointError(f"{args.init_from}: no run settings in this checkpoint")
+        preset = get_preset(args.preset) if args.preset else preset_from_dict(_with_added_fields(parent)["preset"])
+        if args.stage is not None:
+            preset = staged_preset(preset, args.stage)
+        num_envs = args.num_envs or parent.get("num_envs")
+        return preset, num_envs, args.seed if args.seed is not None else parent.get("seed", 0)
     if not args.resume:
         return get_preset(args.preset or "cpu"), args.num_envs, args.seed if args.seed is not None else 0
     if not config_path.is_file():
@@ -554,7 +604,7 @@ def main(argv: list[str] | None = None) -> int:
     distributed.init(device)
     try:
         trainer = Trainer(preset, args.out, num_envs, seed, device, args.resume, distributed=distributed,
-                          console=console)
+                          console=console, init_from=args.init_from)
         if distributed.is_main:
             console.print(f"[bold]fallrec-train[/bold] preset {preset.name}, {num_envs} envs x "
                           f"{distributed.world_size} proc, iteration {trainer.iteration} -> {iterations}, "

@@ -129,6 +129,9 @@ class TerminationCfg:
     # evaluation and the viewer keep every robot in its trial). See FallRecoveryEnv._fell_after_standing.
     fall_after_stand: bool = True
     fall_base_height: float = 0.2     # m; evaluation calls a robot fallen below 0.16 m (stage I): we cut earlier
+    # Subtracted from the reward of the step on which such a robot falls (its episode's last). 0: the fall costs
+    # only the standing reward it forgoes (the paper's rewards). The `polish` stage (rl/presets.py) raises it.
+    fall_penalty: float = 0.0
 
 
 @dataclass
@@ -153,6 +156,8 @@ class EnvCfg:
     def validate(self) -> None:
         if not 0.0 <= self.probe_fraction < 1.0:
             raise ValueError(f"probe_fraction must lie in [0, 1), got {self.probe_fraction}")
+        if self.termination.fall_penalty < 0:
+            raise ValueError(f"termination.fall_penalty must be >= 0 (a cost), got {self.termination.fall_penalty}")
         fractions = (self.resets.arbitrary_fraction, self.resets.stand_fraction, self.resets.crouch_fraction,
                      self.getup_starts.fraction)
         if min(fractions) < 0 or sum(fractions) > 1 + 1e-9:

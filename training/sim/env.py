@@ -155,6 +155,7 @@ class FallRecoveryEnv(VecEnv):
         self.episode_length_buf += 1
         time_outs = self.episode_length_buf.numpy() >= self.max_episode_length
         fell = self._fell_after_standing(s) & ~unstable
+        reward[fell] -= self.cfg.termination.fall_penalty
         dones = time_outs | unstable | fell
         self._apply_pushes()
         self._extras = {"time_outs": torch.from_numpy(time_outs & ~unstable), "log": self._curriculum_log()}
