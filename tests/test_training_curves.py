@@ -1,3 +1,4 @@
+import pytest
 from torch.utils.tensorboard import SummaryWriter
 
 from fallrec.training.eval.training_curves import main, read_curves
@@ -39,3 +40,32 @@ def test_curves_table_carries_a_run_to_a_machine_without_its_events(tmp_path):
     assert [(s, round(v, 6)) for s, v in curves["Train/unassisted_success"]] == [
         (1, 0.01), (2, 0.02), (3, 0.03), (4, 0.04), (5, 0.5), (6, 0.5), (7, 0.5)]
     assert [s for s, _ in curves["Policy/mean_std"]] == [1, 2, 3, 4, 5]
+
+
+def test_a_child_run_continues_its_parents_compute_time(tmp_path):
+    """A run started --init-from at iteration 2 of a drawn parent starts its time axis at the parent's
+    compute time at iteration 2, not at the parent's end or at zero."""
+    import json
+
+    from fallrec.training.eval.training_curves import time_axes
+
+    parent, child = tmp_path / "parent", tmp_path / "child"
+    for run, steps, seconds in ((parent, range(1, 5), 360.0), (child, range(3, 6), 720.0)):
+        w = SummaryWriter(str(run / "tb"))
+        for it in steps:
+            w.add_scalar("Perf/collection_time", seconds / 2, it)
+            w.add_scalar("Perf/learning_time", seconds / 2, it)
+            w.add_scalar("Train/unassisted_success", it / 10, it)
+        w.close()
+    (child / "config.json").write_text(json.dumps(
+        {"init_from": {"checkpoint": str(parent / "checkpoints" / "model_2.pt"), "iteration": 2}}))
+    runs = {child: read_curves(child), parent: read_curves(parent)}
+    axes = time_axes(runs)
+    assert axes[parent] == pytest.approx({1: 0.1, 2: 0.2, 3: 0.3, 4: 0.4})
+    assert axes[child] == pytest.approx({3: 0.4, 4: 0.6, 5: 0.8})
+    alone = time_axes({child: runs[child]})[child]  # parent not drawn: the child's own time from zero
+    assert alone == pytest.approx({3: 0.2, 4: 0.4, 5: 0.6})
+    out = tmp_path / "both.html"
+    main([str(parent), str(child), "--out", str(out)])
+    page = out.read_text()
+    assert "training compute (hours, 2 cores)" in page and '"name":"child"' in page
