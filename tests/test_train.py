@@ -20,7 +20,14 @@ from fake_env import FakeFallEnv, fake_env_factory
 
 from fallrec.training.rl.policy_io import CheckpointError, load_policy, read_checkpoint
 from fallrec.training.rl.presets import ABLATIONS, STAGES, VARIANTS, get_preset, preset_names, preset_to_dict
-from fallrec.training.rl.train import Trainer, build_parser, env_cfg_from_overrides, resolve_run_args
+from fallrec.training.rl.train import (
+    Trainer,
+    build_parser,
+    env_cfg_from_overrides,
+    export_checkpoint,
+    main,
+    resolve_run_args,
+)
 
 TESTS_DIR = Path(__file__).resolve().parent
 PYTHON = sys.executable
@@ -313,6 +320,21 @@ def test_init_from_and_stage_reject_bad_input(tmp_path):
     with pytest.raises(CheckpointError, match="actor"):
         Trainer(other, tmp_path / "c", 8, 0, env_factory=fake_env_factory, init_from=ckpt)
     assert not (tmp_path / "c" / "checkpoints" / "latest.pt").exists()
+
+
+def test_export_of_a_checkpoint_matches_the_runs_own_export(tmp_path):
+    run = tmp_path / "run"
+    Trainer(tiny_preset(), run, 8, 0, env_factory=fake_env_factory).learn(2)  # exports policy.pt on finish
+    path = export_checkpoint(run / "checkpoints" / "model_2.pt", tmp_path / "exported", env_factory=fake_env_factory)
+    own, exported = load_policy(run / "policy.pt"), load_policy(path)
+    assert exported.metadata == own.metadata and exported.metadata["iteration"] == 2
+    obs = torch.randn(5, 540)
+    torch.testing.assert_close(exported.act(obs).actions, own.act(obs).actions, rtol=0, atol=0)
+    assert path.with_suffix(".onnx").stat().st_size > 0
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    assert main(["--export", str(bad), "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
 
 
 KILL_SCRIPT = textwrap.dedent("""

@@ -443,12 +443,40 @@ class Trainer:
 
     def export(self) -> None:
         """Inference checkpoint and ONNX (with deployment metadata) of the final policy."""
-        metadata = policy_metadata(self.env, self.preset)
-        metadata["iteration"] = self.iteration
-        save_policy(self.out / "policy.pt", self.alg.actor, metadata)
-        from fallrec.training.rl.policy import DeterministicPolicy
+        write_policy(self.out, self.alg.actor, self.env, self.preset, self.iteration)
 
-        export_onnx(self.out / "policy.onnx", DeterministicPolicy.from_actor(self.alg.actor), metadata)
+
+def write_policy(out_dir: Path, actor, env, preset: Preset, iteration: int) -> None:
+    """policy.pt (actor + estimator + normalizer + metadata) and policy.onnx of `actor` into out_dir."""
+    from fallrec.training.rl.policy import DeterministicPolicy
+
+    metadata = policy_metadata(env, preset)
+    metadata["iteration"] = iteration
+    save_policy(out_dir / "policy.pt", actor, metadata)
+    export_onnx(out_dir / "policy.onnx", DeterministicPolicy.from_actor(actor), metadata)
+
+
+def export_checkpoint(checkpoint: str | os.PathLike, out_dir: str | os.PathLike,
+                      env_factory: Callable = default_env_factory) -> Path:
+    """Write policy.pt and policy.onnx of a training checkpoint (any model_<it>.pt) into out_dir, as its run
+    would have on finishing there; the networks and metadata come from the checkpoint's own run settings."""
+    data = read_checkpoint(checkpoint, TRAIN_FORMAT)
+    run = _with_added_fields(data.get("run", {}))
+    if "preset" not in run:
+        raise CheckpointError(f"{checkpoint}: no run settings in this checkpoint")
+    preset = preset_from_dict(run["preset"])
+    env = env_factory(env_cfg_from_overrides(preset.env_overrides), 1, 0)
+    try:
+        alg = MoEPPO.build(env.get_observations(), 1, env.num_actions, preset.policy, preset.algo,
+                           preset.critic_hidden, "cpu")
+        load_state_checked(alg.actor, data["alg"]["actor_state_dict"], f"{checkpoint} (actor)")
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        write_policy(out, alg.actor, env, preset, data["iteration"])
+    finally:
+        if hasattr(env, "close"):
+            env.close()
+    return out / "policy.pt"
 
 
 def _percent(rate: float | None) -> str:
@@ -532,6 +560,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="start a new run in --out from another run's training checkpoint (model_<it>.pt or "
                              "latest.pt): its networks, optimizer, normalizers, curricula, counters and random "
                              "state, under its preset (or --preset, same networks) plus --stage")
+    parser.add_argument("--export", metavar="CHECKPOINT", default=None,
+                        help="write policy.pt and policy.onnx of a training checkpoint into --out, then exit")
     parser.add_argument("--stage", default=None,
                         help="with --init-from: the settings to continue under (listed below), e.g. polish")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="learner device (env stays on CPU)")
@@ -581,6 +611,14 @@ def resolve_run_args(args: argparse.Namespace) -> tuple[Preset, int, int]:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console = Console()
+    if args.export is not None:
+        try:
+            path = export_checkpoint(args.export, args.out)
+        except (CheckpointError, ValueError) as err:
+            console.print(f"[red]error:[/red] {err}")
+            return 2
+        console.print(f"exported {args.export} -> {path}, {path.with_suffix('.onnx')}")
+        return 0
     distributed = Distributed.from_env()
     try:
         preset, num_envs, seed = resolve_run_args(args)
