@@ -273,3 +273,25 @@ def test_figures_share_one_plotly_js_beside_them(tmp_path):
     write_figure(tmp_path / "b.html", "<p>b</p>")
     assert js.stat().st_mtime_ns == first and js.stat().st_size > 1_000_000
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.html", "b.html", "plotly.min.js"]
+
+
+def test_a_training_checkpoint_is_evaluated_as_its_export(tmp_path):
+    """model_<it>.pt of a run is evaluated directly, as the policy `fallrec-train --export` writes, and its row
+    is named after its preset and iteration; the same trials give the same numbers as the exported file."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from fake_env import fake_env_factory
+    from test_train import tiny_preset
+
+    from fallrec.training.rl.train import Trainer, export_checkpoint
+
+    Trainer(tiny_preset(), tmp_path / "run", 8, 0, env_factory=fake_env_factory, export_on_finish=False).learn(2)
+    ckpt = tmp_path / "run" / "checkpoints" / "model_2.pt"
+    exported = export_checkpoint(ckpt, tmp_path / "exported")
+    out = tmp_path / "eval.json"
+    main(["--checkpoint", str(ckpt), str(exported), "--trials", "2", "--postures", "supine", "--episode-s", "0.4",
+          "--no-randomize", "--json", str(out)])
+    direct, via_file = json.loads(out.read_text())["checkpoints"]
+    assert direct["name"].startswith("cpu@2") and direct["kind"] == "policy"
+    assert direct["metadata"]["iteration"] == 2
+    for key in ("energy", "smoothness", "torque_safety"):
+        assert direct["all_trials"][key]["mean"] == pytest.approx(via_file["all_trials"][key]["mean"])

@@ -88,9 +88,26 @@ def _label(source: str, metadata: dict) -> str:
     return path.parent.name if path.stem == "policy" and path.parent.name else path.stem
 
 
+def _load_policy(src: str):
+    """An inference checkpoint (policy.pt), or a training checkpoint (model_<it>.pt) exported on the fly the
+    way `fallrec-train --export` writes it. Returns (policy, row label)."""
+    import tempfile
+
+    from fallrec.training.rl.policy_io import POLICY_FORMAT, TRAIN_FORMAT, load_policy, read_checkpoint
+
+    if read_checkpoint(src, (POLICY_FORMAT, TRAIN_FORMAT))["format"] != TRAIN_FORMAT:
+        policy = load_policy(src)
+        return policy, _label(src, policy.metadata)
+    from fallrec.training.rl.train import export_checkpoint
+
+    with tempfile.TemporaryDirectory() as tmp:
+        policy = load_policy(export_checkpoint(src, tmp))
+    return policy, f"{_label(src, policy.metadata)}@{policy.metadata['iteration']}"
+
+
 def load_controllers(sources: list[str]) -> list[Controller]:
     """Load every checkpoint up front, so a bad path fails before any simulation."""
-    from fallrec.training.rl.policy_io import CheckpointError, load_policy
+    from fallrec.training.rl.policy_io import CheckpointError
 
     out = []
     for src in sources:
@@ -98,10 +115,10 @@ def load_controllers(sources: list[str]) -> list[Controller]:
             out.append(Controller(src, src, src))
             continue
         try:
-            policy = load_policy(src)
+            policy, label = _load_policy(src)
         except CheckpointError as err:
             raise EvalError(f"--checkpoint: {err}") from None
-        out.append(Controller(_label(src, policy.metadata), src, "policy", policy, dict(policy.metadata)))
+        out.append(Controller(label, src, "policy", policy, dict(policy.metadata)))
         check_compatible(out[-1])
     names = [c.name for c in out]
     for c in out:  # the same label twice (two runs of one preset): add the path

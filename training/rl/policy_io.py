@@ -88,8 +88,10 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> None:
     os.replace(tmp, path)
 
 
-def read_checkpoint(path: str | os.PathLike, expected_format: str, map_location: str = "cpu") -> dict:
-    """Load a fallrec checkpoint dict, turning every failure into a CheckpointError that says what is wrong."""
+def read_checkpoint(path: str | os.PathLike, expected_format: str | tuple[str, ...],
+                    map_location: str = "cpu") -> dict:
+    """Load a fallrec checkpoint dict, turning every failure into a CheckpointError that says what is wrong.
+    Several accepted formats: the caller dispatches on data["format"]."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
@@ -99,8 +101,10 @@ def read_checkpoint(path: str | os.PathLike, expected_format: str, map_location:
         raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({type(err).__name__}: {err})") from err
     if not isinstance(data, dict) or "format" not in data:
         raise CheckpointError(f"{path}: not a fallrec checkpoint (no 'format' field)")
-    if data["format"] != expected_format:
-        raise CheckpointError(f"{path}: is a {data['format']!r} file, expected {expected_format!r}")
+    accepted = (expected_format,) if isinstance(expected_format, str) else tuple(expected_format)
+    if data["format"] not in accepted:
+        raise CheckpointError(f"{path}: is a {data['format']!r} file, expected "
+                              + " or ".join(repr(f) for f in accepted))
     if data.get("version") != FORMAT_VERSION:
         raise CheckpointError(f"{path}: format version {data.get('version')}, this code reads {FORMAT_VERSION}")
     return data
