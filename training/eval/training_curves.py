@@ -30,6 +30,7 @@ TIME_TAGS = ("Perf/collection_time", "Perf/learning_time")
 # Kept in curves.csv besides the plotted curves: what a reader of the campaign needs to see next to them.
 EXTRA_TAGS = ("Policy/mean_std", "Curriculum/assist_force_fraction", "Curriculum/randomization_scale", *TIME_TAGS)
 CSV_NAME = "curves.csv"
+MAX_POINTS = 1500  # per line of the figure (the csv keeps every iteration)
 
 Curves = dict[str, list[tuple[int, float]]]
 
@@ -116,6 +117,7 @@ def figure(runs: dict[Path, Curves], samples_per_iteration: int, title: str) -> 
         color = f"hsl({(210 + 140 * k) % 360}, 70%, 45%)"
         for col, (tag, _) in enumerate(CURVES, start=1):
             points = sorted(dict(curves.get(tag, [])).items())  # a resumed run rewrites steps: keep the newest
+            points = points[::max(1, len(points) // MAX_POINTS)]  # a few MB of HTML otherwise, for no visible gain
             timed = [(hours[run][s], v) for s, v in points if s in hours[run]]
             for row, xs, ys in ((1, [s * samples_per_iteration / 1e6 for s, _ in points], [v for _, v in points]),
                                 (2, [h for h, _ in timed], [v for _, v in timed])):
