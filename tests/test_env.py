@@ -338,3 +338,88 @@ def test_low_friction_slopes_do_not_explode():
     for _ in range(150):
         env.step(torch.randn(200, 10, generator=g))
     assert env.unstable_count == 0
+
+
+def _stuck_replay_env(n=8, probe_fraction=0.0, **replay):
+    cfg = small_env_cfg(probe_fraction=probe_fraction)
+    cfg.terrain.slope_fraction = 0.0
+    cfg.resets.arbitrary_fraction = cfg.resets.stand_fraction = cfg.resets.crouch_fraction = 0.0
+    for k, v in {"fraction": 1.0, "min_records": 1, "capacity": 64, **replay}.items():
+        setattr(cfg.stuck_replay, k, v)
+    return FallRecoveryEnv(cfg, num_envs=n, seed=0)
+
+
+def _finish_all(env):
+    """Time out every robot's episode on the next step (lying still with zero actions: none stands)."""
+    env.episode_length_buf[:] = env.max_episode_length - 1
+    return env.step(torch.zeros(env.num_envs, 10))
+
+
+def test_stuck_starts_are_recorded_and_replayed_whole():
+    env = _stuck_replay_env()
+    _finish_all(env)
+    assert env.stuck_replay.size == 0, "nothing is recorded during the first episode length (partial episodes)"
+    env._step_count = env.max_episode_length + 1
+    env.reset_envs(np.arange(8))  # fresh, non-replayed starts; buffer still empty so nothing is replayed
+    assert not env.replayed.any()
+    starts, com, postures = env.start_qpos.copy(), env.params.com_offset.copy(), env.posture_id.copy()
+    _, _, dones, extras = _finish_all(env)
+    assert dones.all() and env.stuck_replay.size == 8 and env.stuck_replay.added == 8
+    # Every new episode (fraction 1) replays one of the recorded starts: pose, posture and parameters together.
+    assert env.replayed.all()
+    base = env.model.body("base").id
+    for i in range(8):
+        k = np.flatnonzero((starts == env.start_qpos[i]).all(1))
+        assert len(k) >= 1, "a replayed start is one of the recorded poses"
+        np.testing.assert_array_equal(env.params.com_offset[i], com[k[0]])
+        assert env.posture_id[i] == postures[k[0]]
+        np.testing.assert_allclose(env.models[i].body_ipos[base], env.model.body_ipos[base] + com[k[0]])
+    # A replayed start that stays stuck is not recorded again, and its outcome is logged apart.
+    _, _, _, extras = _finish_all(env)
+    assert env.stuck_replay.added == 8
+    assert extras["log"]["Episode/stuck_replay_success"].tolist() == [0.0] * 8
+    assert extras["log"]["Curriculum/stuck_replay_records"] == 8.0
+
+
+def test_stuck_replay_spares_the_probe_and_robots_that_stood():
+    env = _stuck_replay_env(n=8, probe_fraction=0.5)
+    env._step_count = env.max_episode_length + 1
+    env.has_stood[:2] = True  # they stood (and timed out standing): not stuck
+    _finish_all(env)
+    assert env.stuck_replay.added == 6, "the probe's stuck starts are recorded too (it is only read)"
+    assert not env.replayed[env.probe].any() and env.replayed[~env.probe].all()
+
+
+def test_stuck_replay_buffer_is_a_ring_that_survives_a_resume_with_another_capacity():
+    from fallrec.training.sim.config import StuckReplayCfg
+    from fallrec.training.sim.curriculum import StuckReplay
+
+    buf = StuckReplay(StuckReplayCfg(fraction=0.5, capacity=3, min_records=2))
+    buf.add(x=np.array([0.0]))
+    assert not buf.choose(np.random.default_rng(0), 100).any(), "below min_records nothing is replayed"
+    buf.add(x=np.arange(1.0, 5.0))
+    assert sorted(buf.records["x"].tolist()) == [2.0, 3.0, 4.0] and buf.added == 5
+    assert 30 < buf.choose(np.random.default_rng(0), 100).sum() < 70
+    small = StuckReplay(StuckReplayCfg(capacity=2))
+    small.load_state_dict(buf.state_dict())
+    assert sorted(small.records["x"].tolist()) == [3.0, 4.0] and small.added == 5  # the newest that fit
+    assert StuckReplay(StuckReplayCfg()).state_dict()["size"] == 0
+    empty = StuckReplay(StuckReplayCfg())
+    empty.load_state_dict(StuckReplay(StuckReplayCfg()).state_dict())
+    assert empty.size == 0
+
+
+def test_stuck_replay_state_resumes_and_bad_settings_are_rejected():
+    a = _stuck_replay_env()
+    a._step_count = a.max_episode_length + 1
+    _finish_all(a)
+    b = _stuck_replay_env()
+    b.load_state_dict(a.state_dict())
+    assert b.stuck_replay.size == 8
+    np.testing.assert_array_equal(b.stuck_replay.records["qpos"], a.stuck_replay.records["qpos"])
+    for bad in ({"fraction": 1.5}, {"capacity": 0}, {"min_records": 100, "capacity": 10}):
+        cfg = small_env_cfg()
+        for k, v in bad.items():
+            setattr(cfg.stuck_replay, k, v)
+        with pytest.raises(ValueError, match="stuck_replay"):
+            cfg.validate()

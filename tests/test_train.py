@@ -495,3 +495,13 @@ def test_torchrun_cli_on_the_real_env(tmp_path):
     digests = json.loads((out / "distributed.json").read_text())["rank_digests"]
     assert len(digests) == 2 and digests[0] == digests[1]
     assert load_policy(out / "policy.pt").metadata["preset"] == "cpu"
+
+
+def test_stages_stack_on_a_staged_parent():
+    from fallrec.training.rl.presets import staged_preset
+
+    preset = staged_preset(staged_preset(get_preset("cpu"), "polish"), "stuck-replay")
+    assert preset.name == "cpu+polish+stuck-replay"
+    env_cfg = env_cfg_from_overrides(preset.env_overrides)
+    assert env_cfg.stuck_replay.fraction == 0.5 and env_cfg.termination.fall_penalty == 10.0
+    assert preset.algo.entropy_coef == STAGES["polish"][1]["algo.entropy_coef"]

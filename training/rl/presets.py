@@ -116,6 +116,10 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
     # top of what it forgoes, and half-size policy steps with a smaller entropy bonus let it settle.
     "polish": ("for a run that already gets up: a fall after standing costs 10, desired KL 0.005, entropy 0.0025",
                {"env.termination.fall_penalty": 10.0, "algo.desired_kl": 0.005, "algo.entropy_coef": 0.0025}),
+    # Why: the polished policy's remaining failures are robots stuck still under the hardest randomization draws
+    # (CoM offset, payload; fallrec-eval's outcomes: ~7 % never stand), which uniform sampling shows it rarely.
+    "stuck-replay": ("half of the fallen starts replay a recent stuck one (same pose, posture and randomization)",
+                     {"env.stuck_replay.fraction": 0.5}),
 }
 
 

@@ -118,6 +118,18 @@ class GetupStartCfg:
 
 
 @dataclass
+class StuckReplayCfg:
+    """Replay of stuck starts (curriculum.StuckReplay): episodes that start fallen on flat ground and time out
+    without ever standing are recorded (start pose, posture and every randomized parameter, also from the probe,
+    which only reads); a `fraction` of later fallen-posture resets (never the probe's) restarts from one of the
+    last `capacity` records. Why: the trained policy's failures are mostly robots stuck still under the hardest
+    randomization draws (base CoM offset, payload), which uniform sampling shows it in a few % of episodes."""
+    fraction: float = 0.0
+    capacity: int = 1024
+    min_records: int = 32             # replay starts once this many are recorded
+
+
+@dataclass
 class TerrainCfg:
     slope_fraction: float = 0.3       # fraction of robots on a slope, the rest on flat ground
     slope_deg: Range = (0.0, 15.0)
@@ -152,6 +164,7 @@ class EnvCfg:
     terrain: TerrainCfg = field(default_factory=TerrainCfg)
     termination: TerminationCfg = field(default_factory=TerminationCfg)
     getup_starts: GetupStartCfg = field(default_factory=GetupStartCfg)
+    stuck_replay: StuckReplayCfg = field(default_factory=StuckReplayCfg)
 
     def validate(self) -> None:
         if not 0.0 <= self.probe_fraction < 1.0:
@@ -167,6 +180,10 @@ class EnvCfg:
         if not (0.0 < g.depth_init <= 1.0 and 0.0 < g.depth_step <= 1.0 and g.window_episodes >= 1):
             raise ValueError(f"getup_starts: depth_init and depth_step must lie in (0, 1], window_episodes >= 1, "
                              f"got {g.depth_init}, {g.depth_step}, {g.window_episodes}")
+        sr = self.stuck_replay
+        if not (0.0 <= sr.fraction <= 1.0 and sr.capacity >= 1 and 1 <= sr.min_records <= sr.capacity):
+            raise ValueError(f"stuck_replay: fraction must lie in [0, 1] and 1 <= min_records <= capacity, got "
+                             f"{sr.fraction}, {sr.min_records}, {sr.capacity}")
         if self.episode_s <= 0 or self.decimation < 1 or self.history < 1 or self.nthread < 1:
             raise ValueError("episode_s, decimation, history and nthread must be positive")
         if self.action.mode not in ("default_offset", "current_offset"):

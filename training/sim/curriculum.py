@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import CurriculumCfg, GetupStartCfg
+from .config import CurriculumCfg, GetupStartCfg, StuckReplayCfg
 
 
 class PostureCurriculum:
@@ -140,3 +140,60 @@ class ReverseCurriculum:
     def load_state_dict(self, state: dict) -> None:
         self.depth = state["depth"]
         self.window.load_state_dict(state)
+
+
+class StuckReplay:
+    """The last `capacity` stuck starts (fallen, flat ground, timed out without standing): start pose, posture
+    index and randomized parameters, replayed as whole episodes. Like prioritized level replay (Jiang et al.,
+    2021) with the simplest score, "the policy failed here"; records leave the buffer as newer failures overwrite
+    them (oldest first)."""
+
+    def __init__(self, cfg: StuckReplayCfg):
+        self.cfg = cfg
+        self.records: dict[str, np.ndarray] = {}  # name -> (capacity, ...) array, allocated on the first add
+        self.size = 0    # valid records
+        self.next = 0    # ring slot the next record goes to
+        self.added = 0   # records ever added (a log of how often starts got stuck)
+
+    def add(self, **rows: np.ndarray) -> None:
+        """Record n stuck starts: every keyword is an (n, ...) array (the same keywords on every call)."""
+        n = len(next(iter(rows.values())))
+        if n == 0:
+            return
+        if not self.records:
+            self.records = {k: np.zeros((self.cfg.capacity, *np.shape(v)[1:]), np.asarray(v).dtype)
+                            for k, v in rows.items()}
+        slots = (self.next + np.arange(n)) % self.cfg.capacity
+        for k, v in rows.items():
+            self.records[k][slots] = v
+        self.next = int((self.next + n) % self.cfg.capacity)
+        self.size = min(self.size + n, self.cfg.capacity)
+        self.added += n
+
+    def choose(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """Which of n fallen-posture resets replay a record (boolean mask); none until `min_records` exist."""
+        if self.cfg.fraction <= 0 or self.size < self.cfg.min_records:
+            return np.zeros(n, dtype=bool)
+        return rng.random(n) < self.cfg.fraction
+
+    def sample(self, rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
+        idx = rng.integers(self.size, size=n)
+        return {k: v[idx].copy() for k, v in self.records.items()}
+
+    def state_dict(self) -> dict:
+        return {"records": {k: v.copy() for k, v in self.records.items()}, "size": self.size, "next": self.next,
+                "added": self.added}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore; a buffer saved with another capacity keeps its newest records that fit."""
+        self.records, self.size, self.next, self.added = {}, 0, 0, state["added"]
+        size, nxt = state["size"], state["next"]
+        if size == 0:
+            return
+        saved = {k: np.asarray(v) for k, v in state["records"].items()}
+        capacity = len(next(iter(saved.values())))
+        order = (nxt - size + np.arange(size)) % capacity  # oldest first
+        keep = order[-self.cfg.capacity:]
+        added = self.added
+        self.add(**{k: v[keep] for k, v in saved.items()})
+        self.added = added

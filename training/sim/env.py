@@ -22,12 +22,13 @@ from .curriculum import (
     AssistForceCurriculum,
     PostureCurriculum,
     ReverseCurriculum,
+    StuckReplay,
     SuccessWindow,
     TrainingSchedule,
     VelocityCurriculum,
 )
 from .latency import ActionDelay, ObservationDelay
-from .randomization import ModelWriter, PhysicalParams, sample_params
+from .randomization import PARAM_NAMES, ModelWriter, PhysicalParams, sample_params
 from .resets import POSTURES, GetupBank, PoseBank
 from .rewards import GROUP_STAGES, REWARD_TERMS, AdaptiveSigma, RewardInputs, phi, stability_errors, stage_of
 from .robot import load_robot
@@ -95,6 +96,9 @@ class FallRecoveryEnv(VecEnv):
         self._prev_dq = np.zeros((num_envs, self.num_actions))
         self.ground_normal = np.tile([0.0, 0.0, 1.0], (num_envs, 1))
         self.recovery_offset = np.zeros(num_envs)  # s of recovery already done at the start (getup starts)
+        self.start_qpos = np.zeros((num_envs, self.model.nq))  # start pose on flat ground (before any tilt)
+        self.replayed = np.zeros(num_envs, dtype=bool)  # this episode replays a stuck start
+        self._step_count = 0
 
         # Curricula and the adaptive tracking factor.
         c = cfg.curriculum
@@ -105,6 +109,7 @@ class FallRecoveryEnv(VecEnv):
         self.velocity_curriculum = VelocityCurriculum(c)
         self.schedule = TrainingSchedule(c)
         self.reverse_curriculum = ReverseCurriculum(cfg.getup_starts)
+        self.stuck_replay = StuckReplay(cfg.stuck_replay)
         self.sigma = AdaptiveSigma(cfg.rewards.sigma_ema_rate, cfg.rewards.sigma_min_fraction,
                                    cfg.rewards.adaptive_sigma)
         self._term_weight = np.array([cfg.rewards.term_weight_overrides.get(t.name, t.weight) for t in REWARD_TERMS])
@@ -153,6 +158,7 @@ class FallRecoveryEnv(VecEnv):
         reward[unstable] = 0.0
 
         self.episode_length_buf += 1
+        self._step_count += 1
         time_outs = self.episode_length_buf.numpy() >= self.max_episode_length
         fell = self._fell_after_standing(s) & ~unstable
         reward[fell] -= self.cfg.termination.fall_penalty
@@ -328,6 +334,7 @@ class FallRecoveryEnv(VecEnv):
         if len(fallen):
             self.posture_curriculum.update(self.posture_id[ids][fallen], s.base_height[ids][fallen])
         rate = self.success_window.add(success[~probe])  # the probe must not move the curricula
+        self._record_stuck(ids, unstable)
         getup = (self.posture_id[ids] == self._getup_id) & ~probe
         if getup.any():
             self.reverse_curriculum.update(success[getup])
@@ -344,7 +351,24 @@ class FallRecoveryEnv(VecEnv):
         log["Episode/final_base_height"] = torch.from_numpy(s.base_height[ids])
         log["Episode/unstable"] = torch.from_numpy(unstable.astype(np.float32))
         log["Episode/fell_after_standing"] = torch.from_numpy(fell.astype(np.float32))
+        replayed = self.replayed[ids]
+        if replayed.any():
+            log["Episode/stuck_replay_success"] = torch.from_numpy(success[replayed].astype(np.float32))
         self._extras["success"] = success
+
+    def _record_stuck(self, ids: np.ndarray, unstable: np.ndarray) -> None:
+        """Keep the starts of finished episodes that began fallen on flat ground and never stood (StuckReplay).
+        Only after the first episode length: until then an episode may have begun part-way (a fresh run's
+        random initial episode time) and had no full chance to stand. A replayed start is not recorded again:
+        each record gets the same number of replays on average whether the policy solves it or not, so starts
+        that cannot be solved do not multiply and crowd out the rest."""
+        if self.cfg.stuck_replay.fraction <= 0 or self._step_count <= self.max_episode_length:
+            return
+        stuck = ids[(self.posture_id[ids] < len(self.cfg.resets.postures)) & ~self.has_stood[ids] & ~unstable
+                    & (self.params.slope[ids] == 0.0) & ~self.replayed[ids]]
+        if len(stuck):
+            self.stuck_replay.add(qpos=self.start_qpos[stuck], posture_id=self.posture_id[stuck],
+                                  **{name: getattr(self.params, name)[stuck] for name in PARAM_NAMES})
 
     def _curriculum_log(self) -> dict:
         log = {
@@ -354,6 +378,9 @@ class FallRecoveryEnv(VecEnv):
             "Curriculum/window_success_rate": self.success_window.last_rate,
             "Env/unstable_resets_total": float(self.unstable_count),
         }
+        if self.cfg.stuck_replay.fraction > 0:
+            log["Curriculum/stuck_replay_records"] = float(self.stuck_replay.size)
+            log["Curriculum/stuck_starts_total"] = float(self.stuck_replay.added)
         if self.getup_bank is not None:
             log["Curriculum/getup_depth"] = self.reverse_curriculum.depth
             log["Curriculum/getup_window_success_rate"] = self.reverse_curriculum.window.last_rate
@@ -390,18 +417,31 @@ class FallRecoveryEnv(VecEnv):
         sample_params(self.params, ids[~probe], r, self.cfg.terrain, self.rng, dt,
                       self.schedule.randomization_scale, friction)
         sample_params(self.params, ids[probe], r, FLAT_GROUND, self.rng, dt, 1.0, friction)
+        replay = np.zeros(len(ids), dtype=bool)
+        if not posture:
+            fallen = ~probe & np.isin(names, self.cfg.resets.postures)
+            replay[fallen] = self.stuck_replay.choose(self.rng, int(fallen.sum()))
+        if replay.any():
+            record = self.stuck_replay.sample(self.rng, int(replay.sum()))
+            for name in PARAM_NAMES:
+                getattr(self.params, name)[ids[replay]] = record[name]
+            names[replay] = np.array(self.posture_order)[record["posture_id"]]
+        self.replayed[ids] = replay
         self.ground_normal[ids] = self.params.ground_normal(ids)
         for i in ids:
             self._writer.write(self.models[i], self.params, int(i))
         getup = names == "getup"
         qpos = np.zeros((len(ids), self.model.nq))
         qvel = np.zeros((len(ids), self.model.nv))
-        for k in np.flatnonzero(~getup):
+        for k in np.flatnonzero(~getup & ~replay):
             qpos[k] = self.pose_bank.sample(str(names[k]), self.rng)
+        if replay.any():
+            qpos[replay] = record["qpos"]
         self.recovery_offset[ids] = 0.0
         if getup.any():
             qpos[getup], qvel[getup], self.recovery_offset[ids[getup]] = self.getup_bank.sample(
                 self.rng, self.reverse_curriculum.depth, int(getup.sum()))
+        self.start_qpos[ids] = qpos
         self._place_on_ground(ids, qpos, qvel)
         self.posture_id[ids] = [self.posture_order.index(str(n)) for n in names]
         self._start_episode(ids)
@@ -535,6 +575,7 @@ class FallRecoveryEnv(VecEnv):
             "schedule_iteration": self.schedule.iteration,
             "unstable_count": self.unstable_count,
             "reverse_curriculum": self.reverse_curriculum.state_dict(),
+            "stuck_replay": self.stuck_replay.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -548,6 +589,8 @@ class FallRecoveryEnv(VecEnv):
         self.unstable_count = state["unstable_count"]
         if "reverse_curriculum" in state:  # absent in checkpoints from before getup starts
             self.reverse_curriculum.load_state_dict(state["reverse_curriculum"])
+        if "stuck_replay" in state:  # absent in checkpoints from before stuck replay
+            self.stuck_replay.load_state_dict(state["stuck_replay"])
 
     def close(self) -> None:
         self._rollout.close()
