@@ -505,3 +505,17 @@ def test_stages_stack_on_a_staged_parent():
     env_cfg = env_cfg_from_overrides(preset.env_overrides)
     assert env_cfg.stuck_replay.fraction == 0.5 and env_cfg.termination.fall_penalty == 10.0
     assert preset.algo.entropy_coef == STAGES["polish"][1]["algo.entropy_coef"]
+
+
+def test_init_from_may_change_the_number_of_envs(tmp_path):
+    parent = Trainer(tiny_preset(), tmp_path / "p", 8, 0, env_factory=fake_env_factory, export_on_finish=False)
+    parent.learn(2)
+    ckpt = tmp_path / "p" / "checkpoints" / "latest.pt"
+    args = build_parser().parse_args(["--init-from", str(ckpt), "--num-envs", "16", "--out", str(tmp_path / "c")])
+    preset, num_envs, seed = resolve_run_args(args)
+    assert (preset.name, num_envs) == (parent.preset.name, 16)  # no --stage: the parent's preset as it was
+    child = Trainer(preset, tmp_path / "c", num_envs, seed, env_factory=fake_env_factory, export_on_finish=False,
+                    init_from=ckpt)
+    child.learn(4)  # twice the batch per iteration from the same weights
+    assert child.total_samples == parent.total_samples + 2 * 16 * preset.algo.num_steps_per_env
+    assert json.loads((tmp_path / "c" / "config.json").read_text())["run"]["num_envs"] == 16
