@@ -142,7 +142,8 @@ def test_preset_then_run_changes_state_and_gates_update(viewer, page):
     t0 = time.time()
     page.get_by_role("tab", name="World").click()
     page.get_by_role("button", name="Push now").click()
-    _wait(lambda: gates.get_attribute("data-gates") != first, 10.0, "the gate bars to change")
+    # The default wait: one CI run on an idle clone missed a 10 s limit here while every local run passed.
+    _wait(lambda: gates.get_attribute("data-gates") != first, what="the gate bars to change")
     time.sleep(1.5)
     rate = page.evaluate("window.__gateUpdates") / (time.time() - t0)
     fps = page.evaluate("""() => new Promise(done => { let n = 0; const t = performance.now();
