@@ -56,7 +56,11 @@ def _lively_checkpoint(ckpt: Path) -> Path:
     from fallrec.training.rl.policy import DeterministicPolicy, PolicyCfg
     from fallrec.training.rl.policy_io import save_policy
 
-    net = DeterministicPolicy(PolicyCfg(), 10)
+    # Seeded: drawn from the suite's global RNG, about one net in ten has a saturated gate (one expert at 1.0000
+    # whatever the input), so "the gate bars change" depended on which tests ran before this file.
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        net = DeterministicPolicy(PolicyCfg(), 10)
     with torch.no_grad():  # a lively untrained net: a fresh one barely moves, so its gates barely change
         net.head.gate[-1].weight.mul_(30.0)
         net.head.experts.scale_output_layer(100.0)
@@ -143,7 +147,17 @@ def test_preset_then_run_changes_state_and_gates_update(viewer, page):
     page.get_by_role("tab", name="World").click()
     page.get_by_role("button", name="Push now").click()
     # The default wait: one CI run on an idle clone missed a 10 s limit here while every local run passed.
-    _wait(lambda: gates.get_attribute("data-gates") != first, what="the gate bars to change")
+    t_push = core.t
+    try:
+        _wait(lambda: gates.get_attribute("data-gates") != first, what="the gate bars to change")
+    except AssertionError as e:  # say which side stopped: the sim, the server's card or the page
+        card = viewer.insight.card.content
+        raise AssertionError(
+            f"{e}: page {first!r}; sim t {t_push:.2f} -> {core.t:.2f} s, paused {sim.paused}, "
+            f"controller {core.controller_name!r}, server card data-gates "
+            f"{card.split('data-gates=')[1][:60] if 'data-gates=' in card else None!r}, "
+            f"DOM updates {page.evaluate('window.__gateUpdates')}"
+        ) from None
     time.sleep(1.5)
     rate = page.evaluate("window.__gateUpdates") / (time.time() - t0)
     fps = page.evaluate("""() => new Promise(done => { let n = 0; const t = performance.now();
