@@ -14,7 +14,7 @@ from rsl_rl.storage import RolloutStorage
 
 from fallrec.training.rl import bench_train
 from fallrec.training.rl.ppo import ModelInputs, MoEPPO
-from fallrec.training.rl.presets import get_preset
+from fallrec.training.rl.presets import apply_overrides, get_preset
 from fallrec.training.rl.train import Trainer, _with_added_fields, preset_identity
 
 
@@ -191,3 +191,17 @@ def test_bench_train_is_registered_as_a_console_script():
     assert 'fallrec-bench-train = "fallrec.training.rl.bench_train:main"' in text
     assert sys.modules["fallrec.training.rl.bench_train"].main is bench_train.main
     assert Trainer is bench_train.Trainer  # the benchmark drives fallrec-train's own Trainer
+
+
+def test_set_takes_bools_as_written_and_rejects_a_value_of_the_wrong_type(capsys):
+    assert bench_train._parse_override("algo.bf16_autocast=true") == ("algo.bf16_autocast", True)
+    assert bench_train._parse_override("algo.use_l2c2=False") == ("algo.use_l2c2", False)
+    preset = get_preset("cpu")
+    apply_overrides(preset, {"algo.learning_rate": 1, "algo.bf16_autocast": True})
+    assert preset.algo.learning_rate == 1.0 and isinstance(preset.algo.learning_rate, float)
+    assert preset.algo.bf16_autocast is True
+    for bad in ({"algo.bf16_autocast": "yes"}, {"algo.num_mini_batches": 2.5}, {"algo.learning_rate": "fast"}):
+        with pytest.raises(ValueError, match="algo."):
+            apply_overrides(get_preset("cpu"), bad)
+    assert bench_train.main(["--set", "algo.bf16_autocast=yes"]) == 2
+    assert "algo.bf16_autocast is a bool" in capsys.readouterr().err

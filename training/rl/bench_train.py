@@ -137,6 +137,8 @@ def _parse_override(text: str) -> tuple[str, object]:
     path, sep, raw = text.partition("=")
     if not sep or not path:
         raise argparse.ArgumentTypeError(f"expected FIELD=VALUE, got {text!r}")
+    if raw.lower() in ("true", "false"):  # JSON/shell spelling of a bool
+        return path, raw.lower() == "true"
     try:
         return path, ast.literal_eval(raw)
     except (ValueError, SyntaxError):

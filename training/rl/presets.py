@@ -134,7 +134,20 @@ def apply_overrides(preset: Preset, overrides: dict[str, Any]) -> None:
             target = getattr(target, part)
         if not hasattr(target, leaf):
             raise AttributeError(f"preset has no field {path!r}")
-        setattr(target, leaf, value)
+        setattr(target, leaf, _checked_value(path, getattr(target, leaf), value))
+
+
+def _checked_value(path: str, current: Any, value: Any) -> Any:
+    """`value` in the type of the field it replaces (an int for a float field is widened); else a clear error."""
+    if isinstance(current, bool) or isinstance(value, bool):
+        ok = isinstance(current, bool) and isinstance(value, bool)
+    elif isinstance(current, float) and isinstance(value, int):
+        return float(value)
+    else:
+        ok = current is None or isinstance(value, type(current))
+    if not ok:
+        raise ValueError(f"{path} is a {type(current).__name__} (now {current!r}); got {value!r}")
+    return value
 
 
 def preset_names() -> list[str]:
