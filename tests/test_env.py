@@ -423,3 +423,39 @@ def test_stuck_replay_state_resumes_and_bad_settings_are_rejected():
             setattr(cfg.stuck_replay, k, v)
         with pytest.raises(ValueError, match="stuck_replay"):
             cfg.validate()
+
+
+def test_stuck_replay_from_the_end_pose_and_from_a_buffer_saved_without_end_poses():
+    env = _stuck_replay_env(end_fraction=1.0)
+    env._step_count = env.max_episode_length + 1
+    env.step(torch.full((8, 10), 0.8))  # move every robot away from its start pose, then time out
+    env.episode_length_buf[:] = env.max_episode_length - 1
+    env.step(torch.full((8, 10), 0.8))
+    rec = env.stuck_replay.records
+    assert env.stuck_replay.size == 8 and np.isfinite(rec["end_qpos"][:8]).all()
+    assert np.abs(rec["end_qpos"][:8, 7:] - rec["qpos"][:8, 7:]).max() > 0.05, "the end pose is where it lay"
+    np.testing.assert_array_equal(rec["end_qpos"][:8, :2], 0.0)
+    # end_fraction 1: every new episode starts from a recorded end pose, with that record's parameters.
+    assert env.replayed.all() and env.replayed_end.all()
+    for i in range(8):
+        k = np.flatnonzero((rec["end_qpos"][:8] == env.start_qpos[i]).all(1))
+        assert len(k) >= 1
+        np.testing.assert_array_equal(env.params.com_offset[i], rec["com_offset"][k[0]])
+    _, _, _, extras = _finish_all(env)
+    assert extras["log"]["Episode/stuck_end_replay_success"].tolist() == [0.0] * 8
+    # A buffer from before end poses were kept: its records replay from their starts, new ones from their ends.
+    state = env.state_dict()
+    del state["stuck_replay"]["records"]["end_qpos"]
+    old = _stuck_replay_env(end_fraction=1.0)
+    old.load_state_dict(state)
+    old.reset_envs(np.arange(8))
+    assert old.replayed.all() and not old.replayed_end.any()
+    assert all((old.stuck_replay.records["qpos"][:8] == q).all(1).any() for q in old.start_qpos)
+    old._step_count = old.max_episode_length + 1
+    old.replayed[:] = False
+    _finish_all(old)
+    assert np.isfinite(old.stuck_replay.records["end_qpos"][8:16]).all()
+    with pytest.raises(ValueError, match="end_fraction"):
+        bad = small_env_cfg()
+        bad.stuck_replay.end_fraction = -0.1
+        bad.validate()

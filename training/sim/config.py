@@ -123,10 +123,14 @@ class StuckReplayCfg:
     without ever standing are recorded (start pose, posture and every randomized parameter, also from the probe,
     which only reads); a `fraction` of later fallen-posture resets (never the probe's) restarts from one of the
     last `capacity` records. Why: the trained policy's failures are mostly robots stuck still under the hardest
-    randomization draws (base CoM offset, payload), which uniform sampling shows it in a few % of episodes."""
+    randomization draws (base CoM offset, payload), which uniform sampling shows it in a few % of episodes.
+    `end_fraction` of the replays start instead from the pose the stuck episode ended in (at rest): the shipped
+    policy's stuck trials mostly kick into the same inverted, folded pose within 1 s and then lie still there, a
+    state that the pose bank never starts from and a replayed start reaches only when it fails again."""
     fraction: float = 0.0
     capacity: int = 1024
     min_records: int = 32             # replay starts once this many are recorded
+    end_fraction: float = 0.0
 
 
 @dataclass
@@ -181,9 +185,10 @@ class EnvCfg:
             raise ValueError(f"getup_starts: depth_init and depth_step must lie in (0, 1], window_episodes >= 1, "
                              f"got {g.depth_init}, {g.depth_step}, {g.window_episodes}")
         sr = self.stuck_replay
-        if not (0.0 <= sr.fraction <= 1.0 and sr.capacity >= 1 and 1 <= sr.min_records <= sr.capacity):
-            raise ValueError(f"stuck_replay: fraction must lie in [0, 1] and 1 <= min_records <= capacity, got "
-                             f"{sr.fraction}, {sr.min_records}, {sr.capacity}")
+        if not (0.0 <= sr.fraction <= 1.0 and 0.0 <= sr.end_fraction <= 1.0 and sr.capacity >= 1
+                and 1 <= sr.min_records <= sr.capacity):
+            raise ValueError(f"stuck_replay: fraction and end_fraction must lie in [0, 1] and 1 <= min_records <= "
+                             f"capacity, got {sr.fraction}, {sr.end_fraction}, {sr.min_records}, {sr.capacity}")
         if self.episode_s <= 0 or self.decimation < 1 or self.history < 1 or self.nthread < 1:
             raise ValueError("episode_s, decimation, history and nthread must be positive")
         if self.action.mode not in ("default_offset", "current_offset"):

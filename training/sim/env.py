@@ -98,6 +98,7 @@ class FallRecoveryEnv(VecEnv):
         self.recovery_offset = np.zeros(num_envs)  # s of recovery already done at the start (getup starts)
         self.start_qpos = np.zeros((num_envs, self.model.nq))  # start pose on flat ground (before any tilt)
         self.replayed = np.zeros(num_envs, dtype=bool)  # this episode replays a stuck start
+        self.replayed_end = np.zeros(num_envs, dtype=bool)  # ... from the pose that episode ended in
         self._step_count = 0
 
         # Curricula and the adaptive tracking factor.
@@ -354,6 +355,9 @@ class FallRecoveryEnv(VecEnv):
         replayed = self.replayed[ids]
         if replayed.any():
             log["Episode/stuck_replay_success"] = torch.from_numpy(success[replayed].astype(np.float32))
+        from_end = self.replayed_end[ids]
+        if from_end.any():
+            log["Episode/stuck_end_replay_success"] = torch.from_numpy(success[from_end].astype(np.float32))
         self._extras["success"] = success
 
     def _record_stuck(self, ids: np.ndarray, unstable: np.ndarray) -> None:
@@ -367,7 +371,9 @@ class FallRecoveryEnv(VecEnv):
         stuck = ids[(self.posture_id[ids] < len(self.cfg.resets.postures)) & ~self.has_stood[ids] & ~unstable
                     & (self.params.slope[ids] == 0.0) & ~self.replayed[ids]]
         if len(stuck):
-            self.stuck_replay.add(qpos=self.start_qpos[stuck], posture_id=self.posture_id[stuck],
+            end = self.state[stuck, self._qpos].copy()  # flat ground: world frame is the start poses' frame
+            end[:, :2] = 0.0  # at the origin, as every bank pose starts
+            self.stuck_replay.add(qpos=self.start_qpos[stuck], end_qpos=end, posture_id=self.posture_id[stuck],
                                   **{name: getattr(self.params, name)[stuck] for name in PARAM_NAMES})
 
     def _curriculum_log(self) -> dict:
@@ -421,12 +427,17 @@ class FallRecoveryEnv(VecEnv):
         if not posture:
             fallen = ~probe & np.isin(names, self.cfg.resets.postures)
             replay[fallen] = self.stuck_replay.choose(self.rng, int(fallen.sum()))
+        from_end = np.zeros(len(ids), dtype=bool)  # replays from the pose the stuck episode ended in
         if replay.any():
             record = self.stuck_replay.sample(self.rng, int(replay.sum()))
             for name in PARAM_NAMES:
                 getattr(self.params, name)[ids[replay]] = record[name]
             names[replay] = np.array(self.posture_order)[record["posture_id"]]
+            if self.cfg.stuck_replay.end_fraction > 0:  # records from before end poses were kept: NaN, a start
+                from_end[replay] = ((self.rng.random(int(replay.sum())) < self.cfg.stuck_replay.end_fraction)
+                                    & np.isfinite(record["end_qpos"]).all(1))
         self.replayed[ids] = replay
+        self.replayed_end[ids] = from_end
         self.ground_normal[ids] = self.params.ground_normal(ids)
         for i in ids:
             self._writer.write(self.models[i], self.params, int(i))
@@ -436,7 +447,7 @@ class FallRecoveryEnv(VecEnv):
         for k in np.flatnonzero(~getup & ~replay):
             qpos[k] = self.pose_bank.sample(str(names[k]), self.rng)
         if replay.any():
-            qpos[replay] = record["qpos"]
+            qpos[replay] = np.where(from_end[replay][:, None], record["end_qpos"], record["qpos"])
         self.recovery_offset[ids] = 0.0
         if getup.any():
             qpos[getup], qvel[getup], self.recovery_offset[ids[getup]] = self.getup_bank.sample(
@@ -590,7 +601,11 @@ class FallRecoveryEnv(VecEnv):
         if "reverse_curriculum" in state:  # absent in checkpoints from before getup starts
             self.reverse_curriculum.load_state_dict(state["reverse_curriculum"])
         if "stuck_replay" in state:  # absent in checkpoints from before stuck replay
-            self.stuck_replay.load_state_dict(state["stuck_replay"])
+            saved = state["stuck_replay"]
+            records = saved["records"]
+            if "qpos" in records and "end_qpos" not in records:  # saved before end poses were kept
+                saved = {**saved, "records": {**records, "end_qpos": np.full_like(records["qpos"], np.nan)}}
+            self.stuck_replay.load_state_dict(saved)
 
     def close(self) -> None:
         self._rollout.close()
