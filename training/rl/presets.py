@@ -120,8 +120,8 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
     # (CoM offset, payload; fallrec-eval's outcomes: ~7 % never stand), which uniform sampling shows it rarely.
     "stuck-replay": ("half of the fallen starts replay a recent stuck one (same pose, posture and randomization)",
                      {"env.stuck_replay.fraction": 0.5}),
-    # Why: the stuck-replay policy's remaining failures kick into one inverted, folded pose within 1 s and lie
-    # still there (docs/training.md, "Stuck replay"); practise leaving that pose, not only avoiding it.
+    # Why: the stuck-replay policy's remaining failures stall in the get-up's first-phase pose and lie still
+    # there (docs/training.md, "stuck-end-replay"); practise a second attempt from the stall.
     "stuck-end-replay": ("stuck-replay, and half of the replays start from the pose the stuck episode ended in",
                          {"env.stuck_replay.fraction": 0.5, "env.stuck_replay.end_fraction": 0.5}),
 }

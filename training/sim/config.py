@@ -125,8 +125,8 @@ class StuckReplayCfg:
     last `capacity` records. Why: the trained policy's failures are mostly robots stuck still under the hardest
     randomization draws (base CoM offset, payload), which uniform sampling shows it in a few % of episodes.
     `end_fraction` of the replays start instead from the pose the stuck episode ended in (at rest): the shipped
-    policy's stuck trials mostly kick into the same inverted, folded pose within 1 s and then lie still there, a
-    state that the pose bank never starts from and a replayed start reaches only when it fails again."""
+    policy's stuck trials stall in the get-up's first-phase pose and then lie still there, so the rise from a
+    stall (a second attempt) is what they need and what a start replay shows only after failing again."""
     fraction: float = 0.0
     capacity: int = 1024
     min_records: int = 32             # replay starts once this many are recorded
