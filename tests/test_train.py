@@ -519,3 +519,19 @@ def test_init_from_may_change_the_number_of_envs(tmp_path):
     child.learn(4)  # twice the batch per iteration from the same weights
     assert child.total_samples == parent.total_samples + 2 * 16 * preset.algo.num_steps_per_env
     assert json.loads((tmp_path / "c" / "config.json").read_text())["run"]["num_envs"] == 16
+
+
+def test_a_stage_with_a_fixed_learning_rate_starts_at_it_and_keeps_it(tmp_path):
+    parent = Trainer(tiny_preset(), tmp_path / "p", 8, 0, env_factory=fake_env_factory, export_on_finish=False)
+    parent.learn(2)
+    ckpt = tmp_path / "p" / "checkpoints" / "latest.pt"
+    args = build_parser().parse_args(["--init-from", str(ckpt), "--stage", "anneal", "--out", str(tmp_path / "c")])
+    preset, num_envs, seed = resolve_run_args(args)
+    assert preset.algo.schedule == "fixed" and preset.algo.learning_rate == 1e-4 != parent.alg.learning_rate
+    child = Trainer(preset, tmp_path / "c", num_envs, seed, env_factory=fake_env_factory, export_on_finish=False,
+                    init_from=ckpt)
+    assert child.alg.learning_rate == 1e-4  # not the parent's last adaptive rate
+    assert all(g["lr"] == 1e-4 for g in child.alg.optimizer.param_groups)
+    assert child.alg.optimizer.state_dict()["state"], "the optimizer moments still come from the parent"
+    child.learn(4)
+    assert child.alg.learning_rate == 1e-4

@@ -124,6 +124,10 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
     # there (docs/training.md, "stuck-end-replay"); practise a second attempt from the stall.
     "stuck-end-replay": ("stuck-replay, and half of the replays start from the pose the stuck episode ended in",
                          {"env.stuck_replay.fraction": 0.5, "env.stuck_replay.end_fraction": 0.5}),
+    # Why: consecutive checkpoints of the stuck-replay runs swing by 4-6 points (never-stood 5-11 %) with the
+    # adaptive-KL rate moving between 4e-4 and 2e-3; small fixed steps to settle a policy that already stands.
+    "anneal": ("a fixed learning rate of 1e-4 (instead of the adaptive-KL rule)",
+               {"algo.schedule": "fixed", "algo.learning_rate": 1e-4}),
 }
 
 

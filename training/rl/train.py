@@ -314,6 +314,10 @@ class Trainer:
         match), optimizer, normalizers, learning rate, counters, random streams and env curricula."""
         data = read_checkpoint(path, TRAIN_FORMAT, map_location=self.device)
         self._restore(data, path)
+        if self.preset.algo.schedule != "adaptive":  # a fixed rate is this run's setting, not the parent's last
+            self.alg.learning_rate = self.preset.algo.learning_rate
+            for group in self.alg.optimizer.param_groups:
+                group["lr"] = self.alg.learning_rate
         self.init_from.update(iteration=self.iteration, total_samples=self.total_samples,
                               sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
                               preset=data.get("run", {}).get("preset", {}).get("name"))
