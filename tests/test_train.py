@@ -507,29 +507,31 @@ def test_stages_stack_on_a_staged_parent():
     assert preset.algo.entropy_coef == STAGES["polish"][1]["algo.entropy_coef"]
 
 
-def test_init_from_may_change_the_number_of_envs(tmp_path):
+def _child_of_a_tiny_parent(tmp_path, *args: str) -> tuple[Trainer, Trainer]:
+    """A 2-iteration parent run and a child started from its latest checkpoint with `fallrec-train` arguments."""
     parent = Trainer(tiny_preset(), tmp_path / "p", 8, 0, env_factory=fake_env_factory, export_on_finish=False)
     parent.learn(2)
     ckpt = tmp_path / "p" / "checkpoints" / "latest.pt"
-    args = build_parser().parse_args(["--init-from", str(ckpt), "--num-envs", "16", "--out", str(tmp_path / "c")])
-    preset, num_envs, seed = resolve_run_args(args)
-    assert (preset.name, num_envs) == (parent.preset.name, 16)  # no --stage: the parent's preset as it was
+    cli = build_parser().parse_args(["--init-from", str(ckpt), *args, "--out", str(tmp_path / "c")])
+    preset, num_envs, seed = resolve_run_args(cli)
     child = Trainer(preset, tmp_path / "c", num_envs, seed, env_factory=fake_env_factory, export_on_finish=False,
                     init_from=ckpt)
+    return parent, child
+
+
+def test_init_from_may_change_the_number_of_envs(tmp_path):
+    parent, child = _child_of_a_tiny_parent(tmp_path, "--num-envs", "16")
+    preset = child.preset
+    assert (preset.name, child.num_envs) == (parent.preset.name, 16)  # no --stage: the parent's preset as it was
     child.learn(4)  # twice the batch per iteration from the same weights
     assert child.total_samples == parent.total_samples + 2 * 16 * preset.algo.num_steps_per_env
     assert json.loads((tmp_path / "c" / "config.json").read_text())["run"]["num_envs"] == 16
 
 
 def test_a_stage_with_a_fixed_learning_rate_starts_at_it_and_keeps_it(tmp_path):
-    parent = Trainer(tiny_preset(), tmp_path / "p", 8, 0, env_factory=fake_env_factory, export_on_finish=False)
-    parent.learn(2)
-    ckpt = tmp_path / "p" / "checkpoints" / "latest.pt"
-    args = build_parser().parse_args(["--init-from", str(ckpt), "--stage", "anneal", "--out", str(tmp_path / "c")])
-    preset, num_envs, seed = resolve_run_args(args)
-    assert preset.algo.schedule == "fixed" and preset.algo.learning_rate == 1e-4 != parent.alg.learning_rate
-    child = Trainer(preset, tmp_path / "c", num_envs, seed, env_factory=fake_env_factory, export_on_finish=False,
-                    init_from=ckpt)
+    parent, child = _child_of_a_tiny_parent(tmp_path, "--stage", "anneal")
+    algo = child.preset.algo
+    assert algo.schedule == "fixed" and algo.learning_rate == 1e-4 != parent.alg.learning_rate
     assert child.alg.learning_rate == 1e-4  # not the parent's last adaptive rate
     assert all(g["lr"] == 1e-4 for g in child.alg.optimizer.param_groups)
     assert child.alg.optimizer.state_dict()["state"], "the optimizer moments still come from the parent"

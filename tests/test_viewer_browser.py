@@ -56,8 +56,8 @@ def _lively_checkpoint(ckpt: Path) -> Path:
     from fallrec.training.rl.policy import DeterministicPolicy, PolicyCfg
     from fallrec.training.rl.policy_io import save_policy
 
-    # Seeded: drawn from the suite's global RNG, about one net in ten has a saturated gate (one expert at 1.0000
-    # whatever the input), so "the gate bars change" depended on which tests ran before this file.
+    # Seeded: drawn from the suite's global RNG, the net depended on which tests ran before this file, and the
+    # gate-bars check below failed in the full suite only (every CI run of f031a74..de23f9d) while passing alone.
     with torch.random.fork_rng():
         torch.manual_seed(0)
         net = DeterministicPolicy(PolicyCfg(), 10)
