@@ -112,7 +112,7 @@ def test_json_schema_report_and_figure(tmp_path, tiny_policy):
     )
     report = json.loads(out["json"].read_text())
     assert report["schema"] == eval_report.SCHEMA
-    assert set(report) == {"schema", "config", "timing", "metrics", "checkpoints"}
+    assert set(report) == {"schema", "config", "timing", "metrics", "checkpoints", "paired"}
     assert report["config"]["postures"] == ["stand", "supine"] and report["config"]["trials"] == 4
     assert [c["name"] for c in report["checkpoints"]] == ["hold", "limp", "tiny-untrained"]
     for c in report["checkpoints"]:
@@ -133,6 +133,9 @@ def test_json_schema_report_and_figure(tmp_path, tiny_policy):
     assert hold["outcomes"]["per_posture"]["supine"]["never_stood"]["mean"] == 100.0
     assert hold["outcomes"]["per_posture"]["stand"]["time_to_stand"]["mean"] == pytest.approx(0.02)
     assert limp["outcomes"]["per_posture"]["stand"]["fell_after_standing"]["mean"] == 100.0
+    assert sorted(hold["trial_outcomes"]) == ["N", "N", "S", "S"] and set(limp["trial_outcomes"]) <= {"F", "N"}
+    # Paired against the first (hold): limp loses exactly hold's two standing trials.
+    assert [(p["other"], p["only_reference"], p["only_other"]) for p in report["paired"]][0] == ("limp", 2, 0)
     assert limp["outcomes"]["overall"]["time_to_stand_p50"] is None  # no successful trial to time
     usage = policy["expert_usage"]
     assert np.array(usage["mean_gate_weight"], dtype=float).shape == (2, 3, 3)
@@ -234,6 +237,49 @@ def test_report_from_synthetic_results():
         < table3.index("*Training routes*")
         < table3.index("| cpu/reverse (reverse) |")
     )
+
+
+def test_paired_success_counts_the_discordant_trials():
+    from fallrec.training.eval.metrics import paired_success
+
+    ref = np.array([100.0] * 10 + [0] * 4)
+    other = np.array([100.0] * 8 + [0, 0] + [100] * 4)  # loses 2 of the reference's, wins its 4 failures
+    p = paired_success(ref, other)
+    assert (p["both"], p["only_reference"], p["only_other"]) == (8, 2, 4)
+    assert p["difference"] == pytest.approx(100 * 2 / 14)
+    assert p["mcnemar_p"] == pytest.approx(2 * (1 + 6 + 15) / 64)  # two-sided exact binomial, k <= 2 of 6
+    same = paired_success(ref, ref)
+    assert same["difference"] == 0 and same["mcnemar_p"] == 1.0
+    # Large counts stay exact (no float overflow of 2^n).
+    big = paired_success(np.r_[np.full(1500, 100.0), np.zeros(1500)], np.r_[np.zeros(1500), np.full(1500, 100.0)])
+    assert big["mcnemar_p"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="same trials"):
+        paired_success(ref, ref[:3])
+
+
+def test_report_pairs_checkpoints_trial_by_trial():
+    n = 8
+    per_trial = {k: np.full(n, 0.5) for k in COLUMNS}
+    per_trial["success"] = np.array([100.0, 100, 100, 100, 0, 0, 0, 100])
+    per_trial["never_stood"] = np.array([0.0, 0, 0, 0, 100, 100, 0, 0])
+    per_trial["fell_after_standing"] = np.array([0.0, 0, 0, 0, 0, 0, 100, 0])
+    per_trial["unstable"] = np.zeros(n)
+    per_trial["time_to_stand"] = np.full(n, 1.0)
+    common = dict(source="x.pt", kind="policy", metadata={}, postures=("supine",), trial_posture=np.zeros(n, int),
+                  gate_sum=None, gate_steps=np.zeros((1, 3)), pushes=None, elapsed_s=1.0)
+    first = eval_report.CheckpointResult(name="old", per_trial=per_trial, **common)
+    better = {**per_trial, "success": np.array([100.0, 100, 100, 100, 100, 100, 0, 0]),
+              "never_stood": np.zeros(n), "unstable": np.r_[np.zeros(n - 1), 100.0]}
+    second = eval_report.CheckpointResult(name="new", per_trial=better, **common)
+    cfg = {"trials": n, "postures": ["supine"], "episode_s": 10.0, "randomize": False, "slope_deg": None,
+           "friction": None, "payload_kg": None, "push_mps": None, "seed": 0}
+    report = eval_report.build_report([first, second], cfg, {"total_s": 1.0, "threads": 2}, seed=0,
+                                      n_resamples=20)
+    assert [c["trial_outcomes"] for c in report["checkpoints"]] == ["SSSSNNFS", "SSSSSSFU"]
+    (pair,) = report["paired"]
+    assert (pair["reference"], pair["other"], pair["only_reference"], pair["only_other"]) == ("old", "new", 1, 2)
+    md = eval_report.markdown(json.loads(json.dumps(report)))  # rebuilt from the JSON, as from --json
+    assert "## Paired against old" in md and "| new | 8 | 4 | 1 | 2 | +12.50 ±" in md
 
 
 def test_push_accounting_on_a_scripted_robot():

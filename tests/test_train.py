@@ -187,7 +187,9 @@ def test_run_directory_contents(tmp_path):
     assert policy.act(torch.zeros(2, 540)).actions.shape == (2, 10)
 
 
-def test_a_fresh_run_spreads_episode_times_and_a_resume_does_not(tmp_path):
+def test_every_new_trainer_spreads_episode_times_and_keeps_the_torch_stream(tmp_path):
+    """A fresh run, a resume and an --init-from child all start every robot at t = 0 (checkpoints hold no
+    physics states), so each spreads its episode clocks once; a second learn() call keeps them going."""
     env_holder = []
 
     def factory(cfg, n, seed):
@@ -195,12 +197,18 @@ def test_a_fresh_run_spreads_episode_times_and_a_resume_does_not(tmp_path):
         return env_holder[-1]
 
     preset = tiny_preset(save_interval=1)
+    steps = preset.algo.num_steps_per_env
     Trainer(preset, tmp_path, 64, 0, env_factory=factory, export_on_finish=False).learn(1)
-    first = env_holder[-1].episode_length_buf
+    first = env_holder[-1].episode_length_buf.clone()
     assert len(set(first.tolist())) > 20, "episode times were not spread over the episode"
     resumed = Trainer(preset, tmp_path, 64, 0, resume=True, env_factory=factory, export_on_finish=False)
+    saved_stream = torch.get_rng_state()
+    resumed.learn(1)  # nothing left to train: the spread happens, no rollout runs
+    assert torch.equal(torch.get_rng_state(), saved_stream), "the spread drew from the resumed torch stream"
+    spread = env_holder[-1].episode_length_buf.clone()
+    assert len(set(spread.tolist())) > 20 and not torch.equal(spread, first - steps)
     resumed.learn(2)
-    assert env_holder[-1].episode_length_buf.unique().tolist() == [preset.algo.num_steps_per_env]
+    assert torch.equal(env_holder[-1].episode_length_buf, spread + steps), "a second learn() re-spread the clocks"
 
 
 def test_real_env_run_logs_unassisted_success_and_resumes_the_env_state(tmp_path):

@@ -7,6 +7,7 @@ trials (with a bootstrap spread) is `bootstrap_mean`. Definitions are repeated i
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -238,3 +239,23 @@ def bootstrap_ratio(num: np.ndarray, den: np.ndarray, rng: np.random.Generator,
     ratios = num_b[den_b > 0] / den_b[den_b > 0]  # a resample without any push has no ratio
     lo, hi = np.percentile(ratios, [2.5, 97.5])
     return Estimate(float(num.sum() / den.sum()), float(ratios.std()), float(lo), float(hi), int(den.sum()))
+
+
+def paired_success(reference: np.ndarray, other: np.ndarray) -> dict:
+    """Two controllers on the same trials (success 100 or 0 per trial): how many trials each alone succeeded in,
+    the difference in success (other - reference, %) with its standard error over trials, and McNemar's exact
+    two-sided p-value. Why: trials are paired, so the discordant ones alone carry the comparison; two
+    independent ± of ~0.35 on 4000 trials hide differences the pairing resolves."""
+    a, b = np.asarray(reference) > 0, np.asarray(other) > 0
+    if a.shape != b.shape:
+        raise ValueError(f"paired trials need the same trials, got {a.size} and {b.size}")
+    only_ref, only_other = int((a & ~b).sum()), int((b & ~a).sum())
+    d = 100.0 * (b.astype(float) - a.astype(float))
+    discordant = only_ref + only_other
+    # Exact binomial test of only_other ~ Bin(discordant, 1/2), two-sided (sum of both tails, capped at 1).
+    k = min(only_ref, only_other)
+    tail = sum(math.comb(discordant, i) for i in range(k + 1)) / 2 ** discordant if discordant else 1.0  # exact ints
+    return {"trials": int(a.size), "both": int((a & b).sum()), "only_reference": only_ref,
+            "only_other": only_other, "difference": float(d.mean()),
+            "spread": float(d.std(ddof=1) / math.sqrt(a.size)) if a.size > 1 else None,
+            "mcnemar_p": min(1.0, 2.0 * tail)}

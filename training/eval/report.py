@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .metrics import COLUMNS, OUTCOMES, bootstrap_mean, bootstrap_ratio
+from .metrics import COLUMNS, OUTCOMES, bootstrap_mean, bootstrap_ratio, paired_success
 
 SCHEMA = "fallrec-eval/1"
 STAGES = (1, 2, 3)
@@ -86,6 +86,19 @@ def _all_trials(per_trial: dict[str, np.ndarray], rng: np.random.Generator, n_re
     return {k: bootstrap_mean(per_trial[k], rng, n_resamples).as_dict() for k in MOTION_METRICS}
 
 
+# One letter per trial in the JSON (trial order = the env's, the same for every checkpoint of a run), so runs
+# can be compared trial by trial later: succeeded, never stood, stood then fell, unstable; "-" if not recorded.
+OUTCOME_CODES = {"success": "S", "never_stood": "N", "fell_after_standing": "F", "unstable": "U"}
+
+
+def trial_outcome_codes(per_trial: dict[str, np.ndarray]) -> str:
+    codes = np.full(per_trial["success"].shape, "-")
+    for key, letter in OUTCOME_CODES.items():
+        if key in per_trial:
+            codes[per_trial[key] > 0] = letter
+    return "".join(codes)
+
+
 def summarize(result: CheckpointResult, rng: np.random.Generator, n_resamples: int = 1000) -> dict:
     every = np.ones(result.trial_posture.shape, bool)
     out = {
@@ -106,6 +119,7 @@ def summarize(result: CheckpointResult, rng: np.random.Generator, n_resamples: i
             "per_posture": {p: _outcomes(result.per_trial, result.trial_posture == i, rng, n_resamples)
                             for i, p in enumerate(result.postures)},
         }
+    out["trial_outcomes"] = trial_outcome_codes(result.per_trial)
     if result.gate_sum is not None:
         mean = result.gate_sum / np.maximum(result.gate_steps, 1)[..., None]
         mean[result.gate_steps == 0] = np.nan
@@ -126,12 +140,20 @@ def summarize(result: CheckpointResult, rng: np.random.Generator, n_resamples: i
     return out
 
 
+def paired_against_first(results: list[CheckpointResult]) -> list[dict]:
+    """Every checkpoint after the first against the first, trial by trial (metrics.paired_success)."""
+    ref = results[0]
+    return [{"reference": ref.name, "other": r.name,
+             **paired_success(ref.per_trial["success"], r.per_trial["success"])} for r in results[1:]]
+
+
 def build_report(results: list[CheckpointResult], config: dict, timing: dict, seed: int,
                  n_resamples: int = 1000) -> dict:
     rng = np.random.default_rng(seed)
     return {"schema": SCHEMA, "config": config, "timing": timing,
             "metrics": {k: {"header": h, "better": b} for k, (h, b) in COLUMNS.items()},
-            "checkpoints": [summarize(r, rng, n_resamples) for r in results]}
+            "checkpoints": [summarize(r, rng, n_resamples) for r in results],
+            "paired": paired_against_first(results)}
 
 
 # ------------------------------------------------------------------------------------------------ markdown
@@ -193,6 +215,10 @@ def _first_stand(o: dict) -> str:
             f"({o['time_to_stand_p50']:.2f}, {o['time_to_stand_p90']:.2f})")
 
 
+def _num(value: float | None, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
 def _rtf(compute: dict) -> str:
     rtf = compute.get("realtime_factor_per_robot")
     return "-" if rtf is None else f"{rtf:.2f}x"
@@ -231,6 +257,15 @@ def markdown(report: dict) -> str:
                 "reset as unstable; first stand: mean ± s.e. (median, 90th percentile) over successful trials.",
                 "", _table(rows, ["Method, postures", "success (%)", *[OUTCOMES[k] for k in failures],
                                   OUTCOMES["time_to_stand"]]), ""]
+    if report.get("paired"):
+        rows = [[p["other"], str(p["trials"]), str(p["both"]), str(p["only_reference"]), str(p["only_other"]),
+                 f"{p['difference']:+.2f} ± {_num(p['spread'], '.2f')}", f"{p['mcnemar_p']:.3g}"]
+                for p in report["paired"]]
+        out += [f"## Paired against {report['paired'][0]['reference']}", "",
+                "The same trials, trial by trial: only the trials one side alone succeeded in decide the "
+                "difference (other - reference, ± its standard error over trials); p: McNemar's exact test.", "",
+                _table(rows, ["Method", "trials", "both succeeded", "only reference", "only this",
+                              "difference (points)", "p"]), ""]
     pushed = [c for c in cks if c["pushes"] is not None]
     if pushed:
         rows = [[c["name"], str(c["pushes"]["applied"]), str(c["pushes"]["recovered"]),

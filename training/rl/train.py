@@ -224,6 +224,7 @@ class Trainer:
         if self.dist.enabled:  # K processes share the machine's cores
             self.env_cfg.nthread = max(1, (os.cpu_count() or 1) // self.dist.world_size)
         self.env = env_factory(self.env_cfg, num_envs, seed + self.dist.rank)
+        self._env_fresh = True  # every robot at t = 0 until the first rollout (see learn)
         obs = self.env.get_observations().to(device)
         self.alg = MoEPPO.build(
             obs, num_envs, self.env.num_actions, preset.policy, preset.algo, preset.critic_hidden, device,
@@ -354,9 +355,15 @@ class Trainer:
         if self.dist.is_main:
             self._write_config()
         self.alg.train_mode()
-        if self.iteration == 0 and self.preset.random_initial_episode_time and hasattr(self.env, "episode_length_buf"):
+        if self._env_fresh and self.preset.random_initial_episode_time and hasattr(self.env, "episode_length_buf"):
+            # Every env of a new Trainer starts at t = 0 (no checkpoint holds physics states, so this holds for a
+            # resume or --init-from too): spread the episode clocks, or the batch of each iteration sees one
+            # phase of the episode for ~100 iterations (anneal's first 300 iterations: period-12 reward swings
+            # 9-30 for the first 50). A generator of its own keeps the resumed torch stream as saved.
             buf = self.env.episode_length_buf
-            buf[:] = torch.randint_like(buf, high=int(self.env.max_episode_length))
+            gen = torch.Generator().manual_seed(self.seed + self.dist.rank + 7919 * self.iteration)
+            buf[:] = torch.randint(0, int(self.env.max_episode_length), buf.shape, generator=gen)
+        self._env_fresh = False
         obs = self.env.get_observations().to(self.device)
         samples_per_it = self.num_envs * self.preset.algo.num_steps_per_env * self.dist.world_size
         bar = _progress(self.console, progress and self.dist.is_main)
