@@ -239,6 +239,27 @@ def test_report_from_synthetic_results():
     )
 
 
+def test_paired_with_a_saved_report(capsys, tmp_path):
+    """A checkpoint pairs with a saved report's trials without running it again; other trial settings, or a
+    file that is no report, are a clear error before any trial runs."""
+    common = ["--trials", "4", "--postures", "stand,supine", "--episode-s", "1", "--no-randomize"]
+    saved = tmp_path / "hold.json"
+    main(["--checkpoint", "hold", *common, "--json", str(saved)])
+    out = tmp_path / "limp.json"
+    main(["--checkpoint", "limp", *common, "--threads", "1", "--paired-with", str(saved), "--json", str(out)])
+    (pair,) = json.loads(out.read_text())["paired"]
+    assert (pair["reference"], pair["other"], pair["only_reference"], pair["only_other"]) == (
+        "hold (saved)", "limp", 2, 0)
+    assert "## Paired against hold (saved)" in capsys.readouterr().out
+    code, err = run_cli(capsys, "--checkpoint", "limp", *common, "--seed", "3", "--paired-with", str(saved))
+    assert code == 2 and "settings that differ: seed (saved 0, now 3)" in err
+    (tmp_path / "junk.json").write_text("{not json")
+    code, err = run_cli(capsys, "--checkpoint", "limp", *common, "--paired-with", str(tmp_path / "junk.json"))
+    assert code == 2 and "is not a fallrec-eval --json report" in err
+    code, err = run_cli(capsys, "--checkpoint", "limp", *common, "--paired-with", str(tmp_path / "none.json"))
+    assert code == 2 and "no file" in err
+
+
 def test_paired_success_counts_the_discordant_trials():
     from fallrec.training.eval.metrics import paired_success
 

@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="physics threads")
     p.add_argument("--policy-threads", type=int, default=1,
                    help="torch threads for the policy (1 is fastest on 2 shared cores: measured 10x)")
+    p.add_argument("--paired-with", type=Path, metavar="REPORT.json",
+                   help="also pair every checkpoint, trial by trial, with the first checkpoint of this saved "
+                        "--json report (run with the same trial settings), without running it again")
     p.add_argument("--json", type=Path, help="write every number here")
     p.add_argument("--report", type=Path, help="write the markdown report here")
     p.add_argument("--figure", type=Path, help="write the plotly HTML figure here")
@@ -98,6 +101,37 @@ def cfg_from_args(args: argparse.Namespace) -> EvalCfg:
         payload_kg=parse_range(args.payload_kg, "payload-kg") if args.payload_kg else None,
         randomize=args.randomize, episode_s=args.episode_s, seed=args.seed, batch_size=args.batch_size,
         threads=args.threads, policy_threads=args.policy_threads)
+
+
+# Settings that do not change which trials run or how they score (a saved report with other values still pairs).
+NOT_TRIAL_SETTINGS = ("threads", "policy_threads", "bootstrap", "checkpoints")
+
+
+def trial_settings(config: dict) -> dict:
+    """A report's `config` as JSON values, less what does not define the trials."""
+    return {k: v for k, v in json.loads(json.dumps(config)).items() if k not in NOT_TRIAL_SETTINGS}
+
+
+def load_paired_reference(path: Path, cfg: EvalCfg) -> tuple[str, str]:
+    """(name, per-trial outcome letters) of the first checkpoint of a saved report whose trials are this run's;
+    a clear error before any trial runs otherwise."""
+    try:
+        saved = json.loads(path.read_text())
+        config, first = saved["config"], saved["checkpoints"][0]
+    except FileNotFoundError:
+        raise EvalError(f"--paired-with: no file {path}") from None
+    except (OSError, ValueError, KeyError, IndexError, TypeError) as err:
+        raise EvalError(f"--paired-with: {path} is not a fallrec-eval --json report ({err})") from None
+    if "trial_outcomes" not in first:
+        raise EvalError(f"--paired-with: {path} has no per-trial outcomes (written before they were recorded); "
+                        "run its checkpoint again with this run instead")
+    ours = trial_settings({**asdict(cfg), "episode_s": cfg.episode_seconds})
+    theirs = trial_settings(config)
+    differ = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
+    if differ:
+        raise EvalError("--paired-with: its trials are not this run's; settings that differ: "
+                        + ", ".join(f"{k} (saved {theirs.get(k)!r}, now {ours.get(k)!r})" for k in differ))
+    return f"{first['name']} (saved)", first["trial_outcomes"]
 
 
 def check_outputs(args: argparse.Namespace) -> None:
@@ -135,6 +169,7 @@ def run(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     cfg = cfg_from_args(args)
     check_outputs(args)
+    reference = load_paired_reference(args.paired_with, cfg) if args.paired_with else None
     from .rollout import load_controllers, run_checkpoint
 
     controllers = load_controllers(args.checkpoint)  # all loaded first: a bad file fails before any run
@@ -150,7 +185,7 @@ def run(argv: list[str] | None = None) -> dict:
     # CPU time next to wall time: on a shared machine the wall clock also measures the neighbours.
     timing = {"total_s": time.perf_counter() - start, "cpu_s": time.process_time() - cpu_start,
               "threads": cfg.threads}
-    report = build_report(results, config, timing, cfg.seed, cfg.bootstrap)
+    report = build_report(results, config, timing, cfg.seed, cfg.bootstrap, paired_reference=reference)
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))
     if args.report:

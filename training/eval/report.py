@@ -140,20 +140,26 @@ def summarize(result: CheckpointResult, rng: np.random.Generator, n_resamples: i
     return out
 
 
-def paired_against_first(results: list[CheckpointResult]) -> list[dict]:
-    """Every checkpoint after the first against the first, trial by trial (metrics.paired_success)."""
-    ref = results[0]
-    return [{"reference": ref.name, "other": r.name,
-             **paired_success(ref.per_trial["success"], r.per_trial["success"])} for r in results[1:]]
+def paired_comparisons(results: list[CheckpointResult], reference: tuple[str, str] | None = None) -> list[dict]:
+    """Trial by trial (metrics.paired_success): every checkpoint against a saved report's (name, outcome
+    letters) when given, else every checkpoint after the first against the first."""
+    if reference is not None:
+        name, codes = reference
+        ref_success = 100.0 * (np.frombuffer(codes.encode(), dtype="S1") == b"S")
+        pairs = [(name, ref_success, r) for r in results]
+    else:
+        pairs = [(results[0].name, results[0].per_trial["success"], r) for r in results[1:]]
+    return [{"reference": name, "other": r.name, **paired_success(ref, r.per_trial["success"])}
+            for name, ref, r in pairs]
 
 
 def build_report(results: list[CheckpointResult], config: dict, timing: dict, seed: int,
-                 n_resamples: int = 1000) -> dict:
+                 n_resamples: int = 1000, paired_reference: tuple[str, str] | None = None) -> dict:
     rng = np.random.default_rng(seed)
     return {"schema": SCHEMA, "config": config, "timing": timing,
             "metrics": {k: {"header": h, "better": b} for k, (h, b) in COLUMNS.items()},
             "checkpoints": [summarize(r, rng, n_resamples) for r in results],
-            "paired": paired_against_first(results)}
+            "paired": paired_comparisons(results, paired_reference)}
 
 
 # ------------------------------------------------------------------------------------------------ markdown
