@@ -356,10 +356,10 @@ class Trainer:
             self._write_config()
         self.alg.train_mode()
         if self._env_fresh and self.preset.random_initial_episode_time and hasattr(self.env, "episode_length_buf"):
-            # Every env of a new Trainer starts at t = 0 (no checkpoint holds physics states, so this holds for a
-            # resume or --init-from too): spread the episode clocks, or the batch of each iteration sees one
-            # phase of the episode for ~100 iterations (anneal's first 300 iterations: period-12 reward swings
-            # 9-30 for the first 50). A generator of its own keeps the resumed torch stream as saved.
+            # Every env of a new Trainer starts at t = 0 (no checkpoint holds physics states, so a resume or
+            # --init-from too): spread the episode clocks, or each iteration's batch sees one phase of the
+            # episode (the anneal run's reward swung 9-30 with the 12.5-iteration episode period for its first
+            # ~50 iterations). A generator of its own keeps a resumed torch stream as saved.
             buf = self.env.episode_length_buf
             gen = torch.Generator().manual_seed(self.seed + self.dist.rank + 7919 * self.iteration)
             buf[:] = torch.randint(0, int(self.env.max_episode_length), buf.shape, generator=gen)
