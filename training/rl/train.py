@@ -224,7 +224,6 @@ class Trainer:
         if self.dist.enabled:  # K processes share the machine's cores
             self.env_cfg.nthread = max(1, (os.cpu_count() or 1) // self.dist.world_size)
         self.env = env_factory(self.env_cfg, num_envs, seed + self.dist.rank)
-        self._env_fresh = True  # every robot at t = 0 until the first rollout (see learn)
         obs = self.env.get_observations().to(device)
         self.alg = MoEPPO.build(
             obs, num_envs, self.env.num_actions, preset.policy, preset.algo, preset.critic_hidden, device,
@@ -355,15 +354,14 @@ class Trainer:
         if self.dist.is_main:
             self._write_config()
         self.alg.train_mode()
-        if self._env_fresh and self.preset.random_initial_episode_time and hasattr(self.env, "episode_length_buf"):
-            # Every env of a new Trainer starts at t = 0 (no checkpoint holds physics states, so a resume or
-            # --init-from too): spread the episode clocks, or each iteration's batch sees one phase of the
+        buf = getattr(self.env, "episode_length_buf", None)
+        if self.preset.random_initial_episode_time and buf is not None and not buf.any():
+            # Every robot at t = 0: a new Trainer's env (no checkpoint holds physics states, so after a resume or
+            # --init-from too). Spread the episode clocks, or each iteration's batch sees one phase of the
             # episode (the anneal run's reward swung 9-30 with the 12.5-iteration episode period for its first
             # ~50 iterations). A generator of its own keeps a resumed torch stream as saved.
-            buf = self.env.episode_length_buf
             gen = torch.Generator().manual_seed(self.seed + self.dist.rank + 7919 * self.iteration)
             buf[:] = torch.randint(0, int(self.env.max_episode_length), buf.shape, generator=gen)
-        self._env_fresh = False
         obs = self.env.get_observations().to(self.device)
         samples_per_it = self.num_envs * self.preset.algo.num_steps_per_env * self.dist.world_size
         bar = _progress(self.console, progress and self.dist.is_main)
