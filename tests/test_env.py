@@ -3,6 +3,7 @@ import pytest
 import torch
 from conftest import small_env_cfg
 
+from fallrec.training.sim.config import RandomizationCfg
 from fallrec.training.sim.env import PROPRIO_DIM, FallRecoveryEnv
 from fallrec.training.sim.resets import POSTURES
 
@@ -266,6 +267,22 @@ def test_the_unassisted_probe_runs_the_real_task():
     env._rollout.rollout = spy
     env.step(torch.zeros(64, 10))
     assert (forces[0][probe] == 0).all() and (forces[0][~probe] > 0).all(), "the assist must spare only the probe"
+
+
+def test_over_randomized_training_keeps_the_probe_on_the_paper_ranges():
+    cfg = small_env_cfg(probe_fraction=0.5)
+    cfg.randomization.base_mass_delta_kg = (-4.0, 4.0)  # the `over-randomize` stage's kind of widening
+    cfg.probe_default_ranges = True
+    env = FallRecoveryEnv(cfg, num_envs=64, seed=0)
+    env.schedule.set_iteration(10**6)  # past the ramp: training draws its full (widened) range
+    env.reset_envs(np.arange(64))
+    paper = RandomizationCfg().base_mass_delta_kg
+    mass = env.params.base_mass_delta
+    assert paper[0] <= mass[env.probe].min() and mass[env.probe].max() <= paper[1]
+    assert np.abs(mass[~env.probe]).max() > paper[1], "training robots draw the widened range"
+    cfg.probe_default_ranges = False  # off: the probe shares training's ranges
+    env.reset_envs(np.arange(64))
+    assert np.abs(env.params.base_mass_delta[env.probe]).max() > paper[1]
 
 
 def test_unassisted_success_is_logged_for_the_probe_only():

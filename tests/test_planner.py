@@ -229,6 +229,34 @@ def test_fallrec_eval_has_a_planner_row_with_its_compute(tmp_path):
     assert "## Controller compute" in report and "| planner | 2 |" in report
 
 
+def test_fallrec_eval_planner_set_changes_the_planners_config(tmp_path, capsys):
+    import json
+
+    from fallrec.training.eval.evaluate import main
+
+    base = ["--trials", "2", "--postures", "stand,supine", "--episode-s", "0.2", "--no-randomize"]
+    out, changed = tmp_path / "base.json", tmp_path / "changed.json"
+    main(["--checkpoint", "planner", *base, "--json", str(out)])
+    main(["--checkpoint", "planner", *base, "--planner-set", "hold_candidates=20", "--planner-set",
+          "noise_scales=0.5,1", "--paired-with", str(out), "--json", str(changed)])  # same trials: it pairs
+    row = json.loads(changed.read_text())["checkpoints"][0]
+    assert row["name"] == "planner[hold_candidates=20, noise_scales=(0.5, 1.0)]"
+    cfg = row["compute"]["planner_cfg"]
+    assert cfg["hold_candidates"] == 20 and cfg["noise_scales"] == [0.5, 1.0]
+    assert cfg["num_candidates"] == PlannerCfg().num_candidates
+    capsys.readouterr()
+    for args, message in ((["--planner-set", "hold_candidates=0"], "hold_candidates must be >= 1"),
+                          (["--planner-set", "hold_candidates=2.5"], "takes a whole number"),
+                          (["--planner-set", "seed=3"], "FIELD one of"),
+                          (["--planner-set", "hold_replan_interval_s=0.03"], "whole number of control steps")):
+        with pytest.raises(SystemExit):
+            main(["--checkpoint", "planner", *base, *args])
+        assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", "hold", *base, "--planner-set", "hold_candidates=20"])
+    assert "pass --checkpoint planner" in capsys.readouterr().err
+
+
 def test_viewer_planner_controller_reports_its_real_time_factor():
     from fallrec.app.sim_core import SimCore
 

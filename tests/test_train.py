@@ -345,6 +345,62 @@ def test_export_of_a_checkpoint_matches_the_runs_own_export(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+def test_average_of_checkpoints_is_their_parameter_mean_and_exports(tmp_path):
+    run = tmp_path / "run"
+    Trainer(tiny_preset(save_interval=1), run, 8, 0, env_factory=fake_env_factory, export_on_finish=False).learn(3)
+    sources = [run / "checkpoints" / f"model_{i}.pt" for i in (3, 1, 2)]  # any order: sorted by iteration
+    out = tmp_path / "avg" / "mean.pt"
+    assert main(["--average", *map(str, sources), "--out", str(out)]) == 0
+    avg = read_checkpoint(out, "fallrec-train")
+    states = [read_checkpoint(p, "fallrec-train") for p in sorted(sources)]
+    assert [s["iteration"] for s in avg["averaged_from"]] == [1, 2, 3]
+    assert avg["iteration"] == 3 and avg["total_samples"] == states[-1]["total_samples"]
+    moments = [group["exp_avg"] for group in avg["alg"]["optimizer_state_dict"]["state"].values()]
+    newest = [group["exp_avg"] for group in states[-1]["alg"]["optimizer_state_dict"]["state"].values()]
+    assert all(torch.equal(a, b) for a, b in zip(moments, newest, strict=True))  # the newest one's optimizer
+    for net in ("actor_state_dict", "critic_state_dict"):
+        got = avg["alg"][net]
+        for key, value in got.items():
+            if key.endswith("._std"):  # recomputed from the averaged variance, not averaged itself
+                torch.testing.assert_close(value, got[key.removesuffix("_std") + "_var"].sqrt())
+            elif value.is_floating_point():
+                mean = torch.stack([s["alg"][net][key] for s in states]).mean(0)
+                torch.testing.assert_close(value, mean, rtol=1e-6, atol=1e-7)
+            else:  # sample counts: the newest
+                assert torch.equal(value, states[-1]["alg"][net][key])
+    some = "mlp.gate.0.weight"
+    assert not torch.equal(avg["alg"]["actor_state_dict"][some], states[-1]["alg"]["actor_state_dict"][some])
+    policy = load_policy(export_checkpoint(out, tmp_path / "exported", env_factory=fake_env_factory))
+    assert policy.metadata["averaged_from"] == [1, 2, 3] and policy.metadata["iteration"] == 3
+    from fallrec.training.eval.rollout import load_controllers
+
+    assert load_controllers([str(out)])[0].name == "cpu@avg1-3x3"  # fallrec-eval's row for it
+
+
+def test_average_refuses_mismatched_or_bad_checkpoints(tmp_path, capsys):
+    run, other = tmp_path / "run", tmp_path / "other"
+    Trainer(tiny_preset(save_interval=1), run, 8, 0, env_factory=fake_env_factory, export_on_finish=False).learn(2)
+    wide = tiny_preset(save_interval=1)
+    wide.policy.expert_hidden = (48, 16, 16)
+    Trainer(wide, other, 8, 0, env_factory=fake_env_factory, export_on_finish=False).learn(1)
+    m1, m2 = (str(run / "checkpoints" / f"model_{i}.pt") for i in (1, 2))
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"truncated")
+    out = tmp_path / "avg.pt"
+    cases = [([m1], "at least two"), ([m1, m2, str(other / "checkpoints" / "model_1.pt")], "configured differently"),
+             ([m1, m1], "the same iteration twice"), ([m1, str(bad)], "corrupt"),
+             ([m1, str(tmp_path / "missing.pt")], "no such checkpoint"),
+             ([m1, str(export_checkpoint(m2, tmp_path / "exp", env_factory=fake_env_factory))], "'fallrec-policy'")]
+    for paths, message in cases:
+        assert main(["--average", *paths, "--out", str(out)]) == 2
+        assert message in " ".join(capsys.readouterr().out.split())  # rich wraps long lines
+        assert not out.exists()
+    assert main(["--average", m1, m2, "--out", str(tmp_path / "avg")]) == 2  # a file name, not a folder
+    assert ".pt" in capsys.readouterr().out
+    assert main(["--average", m1, m2, "--export", m1, "--out", str(out)]) == 2
+    assert "separate commands" in capsys.readouterr().out
+
+
 KILL_SCRIPT = textwrap.dedent("""
     import sys, time, torch
     sys.path.insert(0, {tests!r})
@@ -515,6 +571,22 @@ def test_stages_stack_on_a_staged_parent():
     assert preset.algo.entropy_coef == STAGES["polish"][1]["algo.entropy_coef"]
 
 
+@pytest.mark.parametrize("stage", sorted(STAGES))
+def test_every_stage_builds_a_valid_env_config(stage):
+    from fallrec.training.rl.presets import staged_preset
+
+    preset = staged_preset(get_preset("cpu"), stage)
+    env_cfg = env_cfg_from_overrides(json.loads(json.dumps(preset.env_overrides)))  # as config.json holds them
+    env_cfg.validate()
+    for path, value in STAGES[stage][1].items():
+        if path.startswith("env."):
+            target = env_cfg
+            *parents, leaf = path.removeprefix("env.").split(".")
+            for part in parents:
+                target = getattr(target, part)
+            assert list(np.atleast_1d(getattr(target, leaf))) == list(np.atleast_1d(value)), path
+
+
 def _child_of_a_tiny_parent(tmp_path, *args: str) -> tuple[Trainer, Trainer]:
     """A 2-iteration parent run and a child started from its latest checkpoint with `fallrec-train` arguments."""
     parent = Trainer(tiny_preset(), tmp_path / "p", 8, 0, env_factory=fake_env_factory, export_on_finish=False)
@@ -525,6 +597,43 @@ def _child_of_a_tiny_parent(tmp_path, *args: str) -> tuple[Trainer, Trainer]:
     child = Trainer(preset, tmp_path / "c", num_envs, seed, env_factory=fake_env_factory, export_on_finish=False,
                     init_from=ckpt)
     return parent, child
+
+
+def test_wide_experts_stage_grows_the_parents_experts_without_changing_its_actions(tmp_path):
+    from fallrec.training.rl.policy import DeterministicPolicy
+
+    parent, child = _child_of_a_tiny_parent(tmp_path, "--stage", "wide-experts")
+    assert parent.preset.policy.expert_hidden == (32, 16, 16) and child.preset.policy.expert_hidden == (128, 64, 32)
+    assert child.alg.actor.mlp.experts.weights[0].shape == (6, 128, 64)
+    obs = torch.randn(64, 540) * 3
+    before = DeterministicPolicy.from_actor(parent.alg.actor)(obs)[0]
+    after = DeterministicPolicy.from_actor(child.alg.actor)(obs)[0]
+    torch.testing.assert_close(after, before, rtol=1e-4, atol=1e-5)
+    first = child.alg.actor.mlp.experts.first.weight.view(6, 128, -1)
+    assert len({tuple(row[:4].tolist()) for row in first[0]}) == 32, "new units are copies of the old ones"
+    moments = child.alg.optimizer.state_dict()["state"]
+    assert moments and len(moments) == len(parent.alg.optimizer.state_dict()["state"]) - 8  # experts' 8 tensors
+    first = first.detach().clone()
+    pairs = [(i, j) for j in range(32, 128) for i in range(32) if torch.equal(first[0, i], first[0, j])]
+    assert len(pairs) == 96
+    child.learn(4)
+    trained = child.alg.actor.mlp.experts.first.weight.view(6, 128, -1)
+    # the copies' unequal shares of the outgoing weights give them different gradients: they part
+    assert all(not torch.allclose(trained[0, i], trained[0, j]) for i, j in pairs)
+    resumed = Trainer(child.preset, tmp_path / "c", child.num_envs, child.seed, env_factory=fake_env_factory,
+                      export_on_finish=False, resume=True)
+    assert resumed.iteration == 4 and resumed.alg.actor.mlp.experts.weights[0].shape == (6, 128, 64)
+
+
+def test_widening_refuses_narrower_or_deeper_experts():
+    from fallrec.training.rl.widen import widen_expert_state
+
+    state = {"mlp.experts.first.weight": torch.zeros(2 * 8, 5), "mlp.experts.first.bias": torch.zeros(16)}
+    for new in ((4, 4), (8, 4, 4)):
+        with pytest.raises(ValueError, match="layer by layer"):
+            widen_expert_state(state, 2, (8, 4), new, torch.Generator())
+    with pytest.raises(CheckpointError, match="batched experts"):
+        widen_expert_state({}, 2, (8, 4), (16, 8), torch.Generator())
 
 
 def test_init_from_may_change_the_number_of_envs(tmp_path):

@@ -5,7 +5,8 @@ Shared by the CLI (evaluate.py) and the trials (rollout.py), so that rollout doe
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 # No network: zero torque / PD hold at the default pose / predictive-sampling MPC on the true state.
 BASELINES = ("limp", "hold", "planner")
@@ -36,6 +37,7 @@ class EvalCfg:
     push_settle_s: float = 1.0        # standing this long before a push
     push_window_s: float = 4.0        # a push is recovered if the robot stands again this long after it
     bootstrap: int = 1000
+    planner: dict[str, Any] = field(default_factory=dict)  # PlannerCfg fields the 'planner' controller changes
 
     @property
     def episode_seconds(self) -> float:

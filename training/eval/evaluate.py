@@ -14,8 +14,9 @@ import json
 import sys
 import time
 from contextlib import contextmanager
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
+from typing import Any
 
 from fallrec.training.sim.robot import SHIPPED_POLICY
 
@@ -64,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="physics threads")
     p.add_argument("--policy-threads", type=int, default=1,
                    help="torch threads for the policy (1 is fastest on 2 shared cores: measured 10x)")
+    p.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="with --checkpoint planner: change a PlannerCfg field (repeatable), e.g. "
+                        "hold_candidates=32; a tuple field takes comma-separated values")
     p.add_argument("--paired-with", type=Path, metavar="REPORT.json",
                    help="also pair every checkpoint, trial by trial, with the first checkpoint of this saved "
                         "--json report (run with the same trial settings), without running it again")
@@ -100,11 +104,43 @@ def cfg_from_args(args: argparse.Namespace) -> EvalCfg:
         friction=parse_range(args.friction, "friction", 0.0) if args.friction else None,
         payload_kg=parse_range(args.payload_kg, "payload-kg") if args.payload_kg else None,
         randomize=args.randomize, episode_s=args.episode_s, seed=args.seed, batch_size=args.batch_size,
-        threads=args.threads, policy_threads=args.policy_threads)
+        threads=args.threads, policy_threads=args.policy_threads,
+        planner=planner_overrides(args.planner_set, "planner" in args.checkpoint))
+
+
+def planner_overrides(settings: list[str], planner_runs: bool) -> dict[str, Any]:
+    """--planner-set FIELD=VALUE pairs as PlannerCfg field values, in each field's type; the config they make
+    is validated here, before any trial runs."""
+    from fallrec.training.planner import PlannerCfg
+
+    if settings and not planner_runs:
+        raise EvalError("--planner-set changes the planner: pass --checkpoint planner")
+    defaults = PlannerCfg()
+    names = [f.name for f in fields(PlannerCfg) if isinstance(getattr(defaults, f.name), (int, float, tuple))
+             and f.name != "seed"]  # the seed is the evaluation's
+    out: dict[str, Any] = {}
+    for item in settings:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or name not in names:
+            raise EvalError(f"--planner-set: expected FIELD=VALUE with FIELD one of {', '.join(names)}; got {item!r}")
+        current = getattr(defaults, name)
+        try:
+            value: Any = tuple(float(v) for v in text.split(",")) if isinstance(current, tuple) \
+                else type(current)(text)  # int("0.5") is an error, as it should be
+        except ValueError:
+            kind = {int: "a whole number", float: "a number"}.get(type(current), "comma-separated numbers")
+            raise EvalError(f"--planner-set: {name} takes {kind}, got {text!r}") from None
+        out[name] = value
+    try:
+        PlannerCfg(**out).validate()
+    except ValueError as err:
+        raise EvalError(f"--planner-set: {err}") from None
+    return out
 
 
 # Settings that do not change which trials run or how they score (a saved report with other values still pairs).
-NOT_TRIAL_SETTINGS = ("threads", "policy_threads", "bootstrap", "checkpoints")
+NOT_TRIAL_SETTINGS = ("threads", "policy_threads", "bootstrap", "checkpoints", "planner")
 
 
 def trial_settings(config: dict) -> dict:
@@ -173,6 +209,9 @@ def run(argv: list[str] | None = None) -> dict:
     from .rollout import load_controllers, run_checkpoint
 
     controllers = load_controllers(args.checkpoint)  # all loaded first: a bad file fails before any run
+    for controller in controllers:
+        if controller.kind == "planner" and cfg.planner:
+            controller.name = "planner[" + ", ".join(f"{k}={v}" for k, v in cfg.planner.items()) + "]"
     import torch
 
     # Policy and physics alternate, so torch gets no cores to share; its extra threads only spin and slow

@@ -33,12 +33,17 @@ class Controller:
     metadata: dict = field(default_factory=dict)
     planner: object | None = None  # PredictiveSampler, once bound to an env
 
-    def bind(self, env, seed: int) -> None:
+    def bind(self, env, seed: int, planner_overrides: dict | None = None) -> None:
         """Attach per-env state: the planner samples on this env's robots (its models, states, latency)."""
         if self.kind == "planner":
             from fallrec.training.planner import PlannerCfg, PredictiveSampler
 
-            self.planner = PredictiveSampler(env, PlannerCfg(seed=seed))
+            try:
+                self.planner = PredictiveSampler(env, PlannerCfg(seed=seed, **(planner_overrides or {})))
+            except ValueError as err:  # a knob that does not fit this env's control rate
+                if not planner_overrides:
+                    raise
+                raise EvalError(f"--planner-set: {err}") from None
 
     def new_trials(self) -> None:
         if self.planner is not None:
@@ -102,7 +107,9 @@ def _load_policy(src: str):
 
     with tempfile.TemporaryDirectory() as tmp:
         policy = load_policy(export_checkpoint(src, tmp))
-    return policy, f"{_label(src, policy.metadata)}@{policy.metadata['iteration']}"
+    averaged = policy.metadata.get("averaged_from")
+    at = f"avg{min(averaged)}-{max(averaged)}x{len(averaged)}" if averaged else policy.metadata["iteration"]
+    return policy, f"{_label(src, policy.metadata)}@{at}"
 
 
 def load_controllers(sources: list[str]) -> list[Controller]:
@@ -332,7 +339,7 @@ def run_checkpoint(controller: Controller, cfg: EvalCfg, progress_factory=None) 
     postures_all = trial_postures(cfg.trials, len(cfg.postures))
     start, cpu_start = time.perf_counter(), time.process_time()
     env = FallRecoveryEnv(env_cfg_for(cfg, controller.metadata), num_envs=sizes[0], seed=cfg.seed)
-    controller.bind(env, cfg.seed)
+    controller.bind(env, cfg.seed, cfg.planner)
     meter = ComputeMeter()
     crit = StandCriteria.from_robot(env.robot)
     per_trial: dict[str, list[np.ndarray]] = {}

@@ -313,6 +313,7 @@ class Trainer:
         """Continue another run's checkpoint under this run's settings: the same networks (architecture must
         match), optimizer, normalizers, learning rate, counters, random streams and env curricula."""
         data = read_checkpoint(path, TRAIN_FORMAT, map_location=self.device)
+        data = self._widened_parent(data, path)
         self._restore(data, path)
         if self.preset.algo.schedule != "adaptive":  # a fixed rate is this run's setting, not the parent's last
             self.alg.learning_rate = self.preset.algo.learning_rate
@@ -321,6 +322,32 @@ class Trainer:
         self.init_from.update(iteration=self.iteration, total_samples=self.total_samples,
                               sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
                               preset=data.get("run", {}).get("preset", {}).get("name"))
+
+    def _widened_parent(self, data: dict, path: Path) -> dict:
+        """The parent checkpoint as this run's networks read it: if this run's experts are wider than the
+        parent's (a `wide-experts` stage) and nothing else about the policy differs, the parent's experts are
+        widened without changing its actions (widen.py) and their Adam moments start fresh."""
+        from fallrec.training.rl.widen import drop_optimizer_state, widen_expert_state
+
+        parent = dict(_with_added_fields(data.get("run", {})).get("preset", {}).get("policy") or {})
+        own = dataclasses.asdict(self.preset.policy)
+        old_hidden, new_hidden = tuple(parent.get("expert_hidden", ())), tuple(own["expert_hidden"])
+        parent["expert_hidden"] = own["expert_hidden"]
+        if old_hidden == new_hidden or _diff(parent, own):
+            return data  # the same networks, or differences that load_state_checked reports
+        gen = torch.Generator().manual_seed(self.seed)  # its own stream: the run's torch stream stays as saved
+        alg = dict(data["alg"])
+        try:
+            alg["actor_state_dict"] = widen_expert_state(alg["actor_state_dict"], own["num_experts"], old_hidden,
+                                                         new_hidden, gen)
+        except ValueError as err:
+            raise CheckpointError(f"{path}: {err}") from err
+        names = [n for n, p in self.alg.actor.named_parameters()
+                 if id(p) in {id(q) for q in self.alg.actor.policy_parameters()}]
+        widened = {i for i, n in enumerate(names) if n.startswith("mlp.experts.")}
+        alg["optimizer_state_dict"] = drop_optimizer_state(alg["optimizer_state_dict"], widened)
+        self.console.print(f"widened the parent's experts {old_hidden} -> {new_hidden} (same actions)")
+        return {**data, "alg": alg}
 
     def _restore(self, data: dict, path: Path) -> None:
         alg_state = data["alg"]
@@ -455,12 +482,15 @@ class Trainer:
         write_policy(self.out, self.alg.actor, self.env, self.preset, self.iteration)
 
 
-def write_policy(out_dir: Path, actor, env, preset: Preset, iteration: int) -> None:
+def write_policy(out_dir: Path, actor, env, preset: Preset, iteration: int,
+                 averaged_from: list[int] | None = None) -> None:
     """policy.pt (actor + estimator + normalizer + metadata) and policy.onnx of `actor` into out_dir."""
     from fallrec.training.rl.policy import DeterministicPolicy
 
     metadata = policy_metadata(env, preset)
     metadata["iteration"] = iteration
+    if averaged_from:
+        metadata["averaged_from"] = averaged_from
     save_policy(out_dir / "policy.pt", actor, metadata)
     export_onnx(out_dir / "policy.onnx", DeterministicPolicy.from_actor(actor), metadata)
 
@@ -481,7 +511,8 @@ def export_checkpoint(checkpoint: str | os.PathLike, out_dir: str | os.PathLike,
         load_state_checked(alg.actor, data["alg"]["actor_state_dict"], f"{checkpoint} (actor)")
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        write_policy(out, alg.actor, env, preset, data["iteration"])
+        averaged_from = [source["iteration"] for source in data.get("averaged_from", [])]
+        write_policy(out, alg.actor, env, preset, data["iteration"], averaged_from)
     finally:
         if hasattr(env, "close"):
             env.close()
@@ -563,7 +594,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--iterations", type=int, default=None, help="total PPO iterations of the run")
     parser.add_argument("--num-envs", type=int, default=None, help="envs per process (default: the preset's)")
     parser.add_argument("--seed", type=int, default=None, help="seed, default 0; rank r uses seed + r")
-    parser.add_argument("--out", required=True, help="run directory, e.g. runs/NAME")
+    parser.add_argument("--out", required=True,
+                        help="run directory, e.g. runs/NAME (with --export: the folder for policy.pt; with "
+                             "--average: the .pt file to write)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/latest.pt")
     parser.add_argument("--init-from", metavar="CHECKPOINT", default=None,
                         help="start a new run in --out from another run's training checkpoint (model_<it>.pt or "
@@ -571,6 +604,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "state, under its preset (or --preset, same networks) plus --stage")
     parser.add_argument("--export", metavar="CHECKPOINT", default=None,
                         help="write policy.pt and policy.onnx of a training checkpoint into --out, then exit")
+    parser.add_argument("--average", metavar="CHECKPOINT", nargs="+", default=None,
+                        help="write the parameter mean of these training checkpoints of one run (weight "
+                             "averaging) to --out FILE.pt, then exit")
     parser.add_argument("--stage", default=None,
                         help="with --init-from: the settings to continue under (listed below), e.g. polish")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="learner device (env stays on CPU)")
@@ -620,13 +656,23 @@ def resolve_run_args(args: argparse.Namespace) -> tuple[Preset, int, int]:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console = Console()
-    if args.export is not None:
+    if args.export is not None and args.average is not None:
+        console.print("[red]error:[/red] --export and --average are separate commands: pass one")
+        return 2
+    if args.export is not None or args.average is not None:  # one-file commands: write, report, exit
+        from fallrec.training.rl.average import write_average
+
         try:
-            path = export_checkpoint(args.export, args.out)
+            if args.export is not None:
+                path = export_checkpoint(args.export, args.out)
+                done = f"exported {args.export} -> {path}, {path.with_suffix('.onnx')}"
+            else:
+                path = write_average(args.average, args.out)
+                done = f"averaged {len(args.average)} checkpoints -> {path}"
         except (CheckpointError, ValueError) as err:
             console.print(f"[red]error:[/red] {err}")
             return 2
-        console.print(f"exported {args.export} -> {path}, {path.with_suffix('.onnx')}")
+        console.print(done)
         return 0
     distributed = Distributed.from_env()
     try:

@@ -160,6 +160,9 @@ class EnvCfg:
     unstable_qvel: float = 500.0      # |qvel| above this (or non-finite) = unstable robot, reset and counted
     # Fraction of robots that always run the real task (FallRecoveryEnv.probe); training presets use 1/8.
     probe_fraction: float = 0.0
+    # True: the probe draws RandomizationCfg()'s ranges (the paper's, which fallrec-eval uses) while training's
+    # are widened beyond them (over-randomization), so Train/unassisted_success stays the evaluation's task.
+    probe_default_ranges: bool = False
     action: ActionCfg = field(default_factory=ActionCfg)
     rewards: RewardCfg = field(default_factory=RewardCfg)
     curriculum: CurriculumCfg = field(default_factory=CurriculumCfg)

@@ -17,7 +17,7 @@ from mujoco import rollout
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from .config import EnvCfg, TerrainCfg
+from .config import EnvCfg, RandomizationCfg, TerrainCfg
 from .curriculum import (
     AssistForceCurriculum,
     PostureCurriculum,
@@ -422,7 +422,8 @@ class FallRecoveryEnv(VecEnv):
         r, dt = self.cfg.randomization, self.substep_dt
         sample_params(self.params, ids[~probe], r, self.cfg.terrain, self.rng, dt,
                       self.schedule.randomization_scale, friction)
-        sample_params(self.params, ids[probe], r, FLAT_GROUND, self.rng, dt, 1.0, friction)
+        probe_ranges = RandomizationCfg(enabled=r.enabled) if self.cfg.probe_default_ranges else r
+        sample_params(self.params, ids[probe], probe_ranges, FLAT_GROUND, self.rng, dt, 1.0, friction)
         replay = np.zeros(len(ids), dtype=bool)
         if not posture:
             fallen = ~probe & np.isin(names, self.cfg.resets.postures)
