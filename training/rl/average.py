@@ -88,4 +88,3 @@ def write_average(paths: list[str | os.PathLike], out: str | os.PathLike) -> Pat
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_save(averaged, out)
     return out
-

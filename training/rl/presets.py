@@ -130,13 +130,15 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
                {"algo.schedule": "fixed", "algo.learning_rate": 1e-4}),
     # Why: the plateau's failures are the heaviest, highest torsos of the paper's ranges (payload median +1.2 of
     # 2 kg, base CoM +3.7 of 4 cm high; docs/training.md); training a little beyond the ranges fallrec-eval
-    # draws makes those draws interior instead of the edge. The probe keeps the paper's ranges.
+    # draws makes those draws interior instead of the edge. The probe keeps the paper's ranges. (Tried from
+    # anneal 9900 for 205 iterations: more robots stayed down, docs/training.md.)
     "over-randomize": ("payload -2.5..2.5 kg and base CoM offset -5..5 cm in training (paper: 2 kg, 4 cm); the "
                        "probe keeps the paper's ranges",
                        {"env.randomization.base_mass_delta_kg": (-2.5, 2.5),
                         "env.randomization.com_offset_m": (-0.05, 0.05), "env.probe_default_ranges": True}),
     # Why: the same plateau may be the 64-32-16 experts' capacity (the paper's are 512-256-128); the parent's
-    # experts are widened without changing its actions (widen.py), so no campaign is repeated.
+    # experts are widened without changing its actions (widen.py), so no campaign is repeated. (From anneal
+    # 9900 for 260 iterations: the same plateau, docs/training.md; runs/wide-experts continues it.)
     "wide-experts": ("experts 128-64-32, grown from the parent's without changing its actions (Net2Net)",
                      {"policy.expert_hidden": (128, 64, 32)}),
 }
