@@ -342,9 +342,9 @@ class Trainer:
                                                          new_hidden, gen)
         except ValueError as err:
             raise CheckpointError(f"{path}: {err}") from err
-        names = [n for n, p in self.alg.actor.named_parameters()
-                 if id(p) in {id(q) for q in self.alg.actor.policy_parameters()}]
-        widened = {i for i, n in enumerate(names) if n.startswith("mlp.experts.")}
+        experts = {id(p) for n, p in self.alg.actor.named_parameters() if n.startswith("mlp.experts.")}
+        in_order = [p for group in self.alg.optimizer.param_groups for p in group["params"]]  # state dict indices
+        widened = {i for i, p in enumerate(in_order) if id(p) in experts}
         alg["optimizer_state_dict"] = drop_optimizer_state(alg["optimizer_state_dict"], widened)
         self.console.print(f"widened the parent's experts {old_hidden} -> {new_hidden} (same actions)")
         return {**data, "alg": alg}
