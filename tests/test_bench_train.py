@@ -124,14 +124,18 @@ def test_a_failing_compile_falls_back_to_the_eager_update(monkeypatch):
     assert alg._networks_fn == alg._networks and losses["l2c2_policy"] > 0
 
 
-def test_speed_knobs_are_not_part_of_a_runs_identity_and_older_configs_read_as_full_l2c2():
+def test_speed_knobs_are_not_part_of_a_runs_identity_and_older_configs_read_as_they_ran():
     preset = get_preset("cpu")
     identity = preset_identity(preset)
-    assert "torch_compile" not in identity["algo"] and "l2c2_fraction" in identity["algo"]
-    old = {"preset": {"algo": {k: v for k, v in identity["algo"].items() if k != "l2c2_fraction"}}}
-    assert _with_added_fields(old)["preset"]["algo"]["l2c2_fraction"] == 1.0
-    # both presets keep eq. 13 on the whole mini-batch (a quarter learned less in the one comparison we ran)
-    assert get_preset("paper").algo.l2c2_fraction == 1.0 and get_preset("cpu").algo.l2c2_fraction == 1.0
+    assert "torch_compile" not in identity["algo"]
+    assert "l2c2_fraction" in identity["algo"] and "overlap_collection" in identity["algo"]  # they change learning
+    added = ("l2c2_fraction", "overlap_collection")
+    old = {"preset": {"algo": {k: v for k, v in identity["algo"].items() if k not in added}}}
+    algo = _with_added_fields(old)["preset"]["algo"]
+    assert algo["l2c2_fraction"] == 1.0 and algo["overlap_collection"] is False  # how runs before them trained
+    # paper: Table II as written; cpu: half-batch L2C2 with overlapped collection (docs/training.md)
+    assert get_preset("paper").algo.l2c2_fraction == 1.0 and not get_preset("paper").algo.overlap_collection
+    assert get_preset("cpu").algo.l2c2_fraction == 0.5 and get_preset("cpu").algo.overlap_collection
 
 
 def test_fallrec_train_compiles_by_default_and_can_opt_out():
@@ -151,7 +155,13 @@ def _check_consistent(r: dict) -> None:
     assert r["collect_only_samples_per_s"] == pytest.approx(samples / r["collect_only_s"])
     assert r["e2e_iteration_s"] == pytest.approx(r["e2e_collect_s"] + r["e2e_learn_s"])
     assert r["e2e_samples_per_s"] == pytest.approx(samples / r["e2e_iteration_s"])
-    assert r["ratio"] == pytest.approx(r["e2e_samples_per_s"] / r["collect_only_samples_per_s"])
+    assert r["sequential_ratio"] == pytest.approx(r["e2e_samples_per_s"] / r["collect_only_samples_per_s"])
+    if r["overlap_collection"]:
+        assert r["overlap_samples_per_s"] == pytest.approx(samples / r["overlap_iteration_s"])
+        assert r["ratio"] == r["overlap_ratio"] == pytest.approx(r["collect_only_s"] / r["overlap_iteration_s"])
+        assert len(r["per_round"][0]) == 4 and r["overlap_collect_s"] > 0 and r["overlap_learn_s"] > 0
+    else:
+        assert r["ratio"] == r["sequential_ratio"] and len(r["per_round"][0]) == 3
     assert r["learn_fraction"] == pytest.approx(r["e2e_learn_s"] / r["e2e_iteration_s"])
     assert r["cpu_ratio"] == pytest.approx(r["collect_only_cpu_s"] / (r["e2e_collect_cpu_s"] + r["e2e_learn_cpu_s"]))
     assert len(r["per_round"]) == len(r["per_round_cpu"]) == r["rounds"]
@@ -165,7 +175,11 @@ def test_measure_on_the_fake_env_returns_consistent_fields():
     preset.algo.num_steps_per_env = 4
     r = bench_train.measure(preset, num_envs=8, rounds=2, warmup=1, env_factory=fake_env_factory)
     _check_consistent(r)
-    assert r["num_envs"] == 8 and r["steps_per_env"] == 4 and r["rounds"] == 2
+    assert r["num_envs"] == 8 and r["steps_per_env"] == 4 and r["rounds"] == 2 and r["overlap_collection"]
+    preset.algo.overlap_collection = False
+    sequential = bench_train.measure(preset, num_envs=8, rounds=1, warmup=1, env_factory=fake_env_factory)
+    _check_consistent(sequential)
+    assert not sequential["overlap_collection"] and "overlap_ratio" not in sequential
 
 
 def test_cli_on_the_real_env_prints_one_consistent_report(capsys):
@@ -173,7 +187,7 @@ def test_cli_on_the_real_env_prints_one_consistent_report(capsys):
                              "--set", "algo.num_steps_per_env=2", "--json"])
     assert code == 0
     out = capsys.readouterr().out
-    for label in ("collection only", "end to end", "ratio e2e/collect", "learn / collect"):
+    for label in ("collection only", "sequential", "overlapped", "ratio e2e/collect", "learn / collect"):
         assert label in out, out
     import json
 

@@ -21,6 +21,7 @@ from fake_env import FakeFallEnv, fake_env_factory
 from fallrec.training.rl.policy_io import CheckpointError, load_policy, read_checkpoint
 from fallrec.training.rl.presets import ABLATIONS, STAGES, VARIANTS, get_preset, preset_names, preset_to_dict
 from fallrec.training.rl.train import (
+    IterationTimes,
     Trainer,
     build_parser,
     env_cfg_from_overrides,
@@ -86,6 +87,7 @@ def test_cpu_preset_keeps_the_method_and_changes_only_sizes():
         "num_learning_epochs",
         "bf16_autocast",
         "l2c2_fraction",  # how much of each mini-batch eq. 13 sees (same loss in expectation)
+        "overlap_collection",  # the next rollout collected beside the update (decoupled PPO)
         "name",
     }
 
@@ -226,7 +228,7 @@ def test_real_env_run_logs_unassisted_success_and_resumes_the_env_state(tmp_path
     preset = tiny_preset(save_interval=2)
     first = Trainer(preset, tmp_path, 16, 0, env_factory=real_env, export_on_finish=False)
     first.learn(2)
-    line = first._log({}, 1.0, 1.0, 1)
+    line = first._log({}, IterationTimes(1.0, 1.0, 2.0), 1)
     assert "unassisted" in line and first.stats.unassisted_success_rate is not None
     saved = first.env.state_dict()
     assert saved["schedule_iteration"] == 1

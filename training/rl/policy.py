@@ -250,6 +250,10 @@ class UprightScaledGaussian(GaussianDistribution):
         super().__init__(output_dim, init_std=init_std, std_range=std_range)
         self.upright_scale, self.uprightness = upright_scale, uprightness
         self.upright: torch.Tensor | None = None
+        # Where sample() draws from: None is torch's global stream. The overlapped rollout worker gives its copy a
+        # stream of its own, so that collecting beside the update (which draws from the global one) stays
+        # reproducible.
+        self.generator: torch.Generator | None = None
 
     def update(self, mlp_output: torch.Tensor) -> None:
         super().update(mlp_output)
@@ -259,6 +263,12 @@ class UprightScaledGaussian(GaussianDistribution):
         rise = ((self.upright - lo) / (hi - lo)).clamp(0.0, 1.0).unsqueeze(-1)
         factor = 1.0 - (1.0 - self.upright_scale) * rise
         self._distribution = torch.distributions.Normal(mlp_output, self._distribution.stddev * factor)
+
+    def sample(self) -> torch.Tensor:
+        if self.generator is None:
+            return super().sample()
+        with torch.no_grad():  # Normal.sample's draw, from this distribution's own stream
+            return torch.normal(self._distribution.loc, self._distribution.scale, generator=self.generator)
 
 
 class MoEActorModel(MLPModel):

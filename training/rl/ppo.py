@@ -3,6 +3,10 @@
 rsl-rl-lib has no auxiliary-loss hook, so `update()` is re-stated here: the surrogate, clipped value loss, entropy
 bonus and adaptive-KL learning-rate rule are rsl_rl's `PPO.update` (pinned version), the extra terms are added to
 the same backward pass. Rollout (`act`, `process_env_step`, `compute_returns`) is inherited unchanged.
+
+A rollout collected one update late (overlapped collection, overlap.py) is learned from as decoupled PPO
+(Hilton, Cobbe & Schulman, "Batch size-invariance for policy optimization", 2022): `prepare_rollout` re-centres
+the clip range and the adaptive-KL rule on the current policy and weights each row by pi_current / pi_behaviour.
 """
 
 from __future__ import annotations
@@ -30,6 +34,10 @@ from fallrec.training.rl.presets import AlgoCfg
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["critic"]}
 HEIGHT_KEY = "height"  # obs group with the privileged base height (N, 1): the estimator's label
+# Upper bound of the importance weight pi_current / pi_behaviour of a late rollout's row. One update moves the
+# policy by KL ~ desired_kl (0.01), so weights spread ~ +-15 %; the bound only stops a rare outlier from
+# dominating a mini-batch (IMPALA's V-trace truncates its weights the same way, at 1).
+BEHAVIOUR_WEIGHT_CAP = 2.0
 
 
 @dataclass
@@ -47,6 +55,7 @@ class ModelInputs:
     next_valid: torch.Tensor  # (B,) bool: transition t not terminal (not done) and s_t+1 stored in this rollout
     next_actor: torch.Tensor | None  # (M, D_a) s_t+1 of the first M rows (M: AlgoCfg.l2c2_fraction of B)
     next_critic: torch.Tensor | None  # (M, D_c)
+    weight: torch.Tensor | None = None  # (B,) pi_current / pi_behaviour of a late rollout's rows, else None
 
 
 def _l2c2_sum(out: torch.Tensor, out_interp: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -121,6 +130,8 @@ class MoEPPO(PPO):
         est_params = self.actor.estimator_parameters()
         self.estimator_optimizer = torch.optim.Adam(est_params, lr=cfg.estimator_lr, fused=True) if est_params else None
         self.gate_usage: torch.Tensor | None = None  # (E,) mean gate weights over the last update
+        self._behaviour_weight: torch.Tensor | None = None  # (T, N, 1), set by prepare_rollout for a late rollout
+        self._late_terms: dict[str, torch.Tensor] = {}  # its statistics, logged with the next update's losses
         # The networks as the update calls them (`_networks`): eager, or torch.compile'd (AlgoCfg.torch_compile).
         # act() and checkpoints always use the modules themselves.
         self._networks_fn: Callable[..., tuple[HeadOutput, torch.Tensor]] = self._networks
@@ -157,6 +168,47 @@ class MoEPPO(PPO):
         with self._autocast():
             return super().act(obs)
 
+    def swap_storage(self, storage: RolloutStorage) -> RolloutStorage:
+        """Learn next from `storage`, filled by a rollout worker (overlap.py); returns the storage it replaces,
+        cleared, for the worker to refill. `prepare_rollout` then computes its returns."""
+        spare, self.storage = self.storage, storage
+        spare.clear()
+        return spare
+
+    def prepare_rollout(self, last_obs: TensorDict, late: bool) -> None:
+        """Returns and advantages of the stored rollout, with this critic (`last_obs`: the observation after it).
+
+        `late`: the rollout was collected with the networks from before the last update (beside that update).
+        Then one forward pass of the current networks over the rollout replaces the stored values, log-probs and
+        distribution parameters, so the clipped surrogate, value clipping and adaptive-KL rule measure the policy
+        change of this update alone, as for a fresh rollout; the surrogate of each row is weighted by
+        pi_current / pi_behaviour (capped at BEHAVIOUR_WEIGHT_CAP) so that it stays an estimate for the current
+        policy. (The time-out bootstrap already added to the rewards keeps the worker critic's value.)"""
+        st = self.storage
+        with torch.inference_mode():
+            if late:
+                obs, actions = st.observations.flatten(0, 1), st.actions.flatten(0, 1)
+                with self._autocast():
+                    values = self.critic(obs).float()
+                    head = self.actor.mlp.forward_all(self.actor.get_latent(obs))
+                distribution = self.actor.distribution
+                if isinstance(distribution, UprightScaledGaussian):
+                    distribution.upright = observed_uprightness(obs)
+                distribution.update(head.actions)
+                log_prob = self.actor.get_output_log_prob(actions).view_as(st.actions_log_prob)
+                log_ratio = log_prob - st.actions_log_prob
+                weight = log_ratio.exp()
+                self._behaviour_weight = weight.clamp(max=BEHAVIOUR_WEIGHT_CAP)
+                self._late_terms = {"behaviour_weight": weight.mean(),
+                                       "behaviour_capped": (weight > BEHAVIOUR_WEIGHT_CAP).float().mean(),
+                                       "behaviour_kl": ((weight - 1) - log_ratio).mean()}  # k3 estimator of KL
+                st.values.copy_(values.view_as(st.values))
+                st.actions_log_prob.copy_(log_prob)
+                params = self.actor.output_distribution_params
+                for stored, param in zip(st.distribution_params, params, strict=True):  # type: ignore[arg-type]
+                    stored.copy_(param.reshape(stored.shape))
+            self.compute_returns(last_obs)
+
     def _mini_batches(self) -> Iterator[tuple[RolloutStorage.Batch, ModelInputs]]:
         """rsl_rl's mini_batch_generator (one permutation, reused every epoch), plus L2C2 partners.
 
@@ -181,6 +233,7 @@ class MoEPPO(PPO):
         actions, values, returns = take(st.actions), take(st.values), take(st.returns)
         old_log_prob, advantages = take(st.actions_log_prob), take(st.advantages)
         old_params = tuple(take(p) for p in st.distribution_params)  # type: ignore[union-attr]
+        weights = take(self._behaviour_weight).squeeze(-1) if self._behaviour_weight is not None else None
         # Normalized once in storage order, then gathered: every row and its L2C2 partner read the same table
         # (normalizing is per row, so this equals normalizing the gathered rows).
         with torch.no_grad():
@@ -216,6 +269,7 @@ class MoEPPO(PPO):
                     next_valid=next_valid[rows],
                     next_actor=next_actor[l2c2_rows] if next_actor is not None else None,
                     next_critic=next_critic[l2c2_rows] if next_critic is not None else None,
+                    weight=weights[rows] if weights is not None else None,
                 )
                 yield batch, inputs
 
@@ -243,11 +297,15 @@ class MoEPPO(PPO):
                 param_group["lr"] = self.learning_rate
         return kl_mean.item()
 
-    def _ppo_loss(self, batch: RolloutStorage.Batch, values: torch.Tensor, log_prob: torch.Tensor) -> tuple:
-        """rsl_rl's clipped surrogate and (clipped) value loss."""
+    def _ppo_loss(self, batch: RolloutStorage.Batch, values: torch.Tensor, log_prob: torch.Tensor,
+                  weight: torch.Tensor | None = None) -> tuple:
+        """rsl_rl's clipped surrogate and (clipped) value loss; `weight` (B,) scales each row's surrogate (a late
+        rollout's pi_current / pi_behaviour, decoupled PPO)."""
         ratio = torch.exp(log_prob - torch.squeeze(batch.old_actions_log_prob))
         adv = torch.squeeze(batch.advantages)
         surrogate = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1.0 - self.clip_param, 1.0 + self.clip_param))
+        if weight is not None:
+            surrogate = surrogate * weight
         if self.use_clipped_value_loss:
             value_clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
             value_loss = torch.max((values - batch.returns).pow(2), (value_clipped - batch.returns).pow(2)).mean()
@@ -302,7 +360,7 @@ class MoEPPO(PPO):
         log_prob = self.actor.get_output_log_prob(batch.actions)
         if self.desired_kl is not None and self.schedule == "adaptive":
             terms["kl"] = torch.tensor(self._adapt_learning_rate(batch, self.actor.output_distribution_params))
-        terms["surrogate"], terms["value"] = self._ppo_loss(batch, values, log_prob)
+        terms["surrogate"], terms["value"] = self._ppo_loss(batch, values, log_prob, inputs.weight)
         terms["entropy"] = self.actor.output_entropy.mean()
         loss = terms["surrogate"] + self.value_loss_coef * terms["value"] - self.entropy_coef * terms["entropy"]
 
@@ -378,7 +436,10 @@ class MoEPPO(PPO):
         num_updates = self.num_learning_epochs * self.num_mini_batches
         self.gate_usage = gate_sum / num_updates if gate_sum is not None else None
         self.storage.clear()
-        return {key: float(value) / num_updates for key, value in sums.items()}
+        losses = {key: float(value) / num_updates for key, value in sums.items()}
+        losses.update({key: float(value) for key, value in self._late_terms.items()})
+        self._behaviour_weight, self._late_terms = None, {}
+        return losses
 
     def save(self) -> dict:
         saved = super().save()

@@ -42,6 +42,9 @@ class AlgoCfg:
     # torch.compile (inductor) the actor and critic networks as the update calls them (fused elementwise ops).
     # Only speed: not part of a run's identity (a run may be resumed either way); eager if compiling fails.
     torch_compile: bool = False
+    # Collect the next rollout while the update runs, with the networks from before it (overlap.py; the update
+    # is then decoupled PPO, ppo.py). Part of a run's identity: it changes what a sample teaches, a little.
+    overlap_collection: bool = False
 
 
 @dataclass
@@ -72,15 +75,16 @@ def _cpu() -> Preset:
     # Same architecture and losses, only sizes change: fewer envs, narrower experts / critic / estimator, two
     # PPO epochs. Why: the update is compute-bound on 2 cores. Per sample and epoch (actor twice for L2C2,
     # forward + backward) the 128-64-32 experts cost ~7 MFLOP and ran at 0.6k samples/s end to end; the
-    # 541 -> 6 x width first expert layer dominates, so width 64 and 2 epochs cut the update ~4x. L2C2 stays on
-    # the whole mini-batch: a quarter (AlgoCfg.l2c2_fraction = 0.25, the same loss in expectation) cut the update
-    # ~35 %, but on the assisted-rising probe (seed 0) it learned less: success 86 % vs 47 % after 70 iterations
-    # (crouched starts, tests/test_learning.py: 34 % vs 26 %).
+    # 541 -> 6 x width first expert layer dominates, so width 64 and 2 epochs cut the update ~4x.
+    # Throughput (issue 9, docs/training.md "Overlapped collection"): the next rollout is collected beside the
+    # update, and L2C2 (eq. 13) is evaluated on half of each mini-batch (the same loss in expectation); together
+    # ~1.2x the samples/s of the sequential whole-batch update, with the same learning-ladder curves. (A quarter
+    # learned less in one earlier probe: assisted rising 86 % vs 47 % after 70 iterations.)
     return Preset(
         name="cpu",
         num_envs=512,
         policy=PolicyCfg(expert_hidden=(64, 32, 16), estimator_hidden=(64, 32), encoder_channels=16),
-        algo=AlgoCfg(num_learning_epochs=2, bf16_autocast=False),
+        algo=AlgoCfg(num_learning_epochs=2, bf16_autocast=False, overlap_collection=True, l2c2_fraction=0.5),
         critic_hidden=(128, 64, 32),
         env_overrides=dict(TRAINING_ENV),
         save_interval=50,

@@ -35,6 +35,7 @@ import torch
 import torch.distributed as dist
 from rich.console import Console
 
+from fallrec.training.rl.overlap import RolloutWorker
 from fallrec.training.rl.policy_io import (
     FORMAT_VERSION,
     TRAIN_FORMAT,
@@ -139,6 +140,17 @@ def policy_metadata(env, preset: Preset) -> dict[str, Any]:
     }
 
 
+@dataclass
+class IterationTimes:
+    """Seconds of one training iteration. Overlapped: `collect_s` is the next rollout's, collected beside the
+    update, and `wall_s` is less than their sum."""
+
+    collect_s: float
+    learn_s: float
+    wall_s: float
+    overlapped: bool = False
+
+
 class EpisodeStats:
     """Episode returns/lengths (last 100, as rsl-rl's logger) and per-iteration means of the env's log dict."""
 
@@ -232,10 +244,20 @@ class Trainer:
         self.iteration = 0  # completed iterations
         self.total_samples = 0
         self.stats = EpisodeStats(num_envs, device)
+        self._collector_rng: torch.Tensor | None = None  # the worker's action-noise stream, from a checkpoint
         if resume:
             self._load_latest()
         elif self.init_from is not None:
             self._start_from(Path(self.init_from["checkpoint"]))
+        # Overlapped collection (AlgoCfg.overlap_collection, overlap.py); one process only: with torchrun the
+        # ranks already share the cores.
+        self.worker: RolloutWorker | None = None
+        self._rollout_waiting = False  # the worker's storage holds a rollout collected beside the last update
+        self._env_means: dict[str, float] = {}  # the env's log means of the last iteration's rollout
+        if preset.algo.overlap_collection and not self.dist.enabled:
+            self.worker = RolloutWorker(self.alg, seed + 7_000_003 + 7919 * self.iteration)
+            if self._collector_rng is not None:
+                self.worker.generator.set_state(self._collector_rng)
         if self.dist.enabled:
             self.alg.broadcast_parameters()
         self.writer = None
@@ -286,6 +308,7 @@ class Trainer:
             "learning_rate": self.alg.learning_rate,
             "torch_rng": torch.get_rng_state(),
             "env_state": self.env.state_dict() if hasattr(self.env, "state_dict") else {},
+            **({"collector_rng": self.worker.generator.get_state()} if self.worker is not None else {}),
         }
 
     def save_checkpoint(self) -> None:
@@ -357,6 +380,7 @@ class Trainer:
         self.alg.learning_rate = data["learning_rate"]
         self.iteration, self.total_samples = data["iteration"], data["total_samples"]
         torch.set_rng_state(data["torch_rng"])  # the same action-noise stream the run would have drawn
+        self._collector_rng = data.get("collector_rng")  # an overlapped run's worker stream
         if data.get("env_state"):
             self.env.load_state_dict(data["env_state"])
         for name, obj in data.get("env_curriculum", {}).items():  # older checkpoints
@@ -365,17 +389,75 @@ class Trainer:
 
     # ------------------------------------------------------------------------------------------ training
 
+    def _env_step(self, actions: torch.Tensor) -> tuple:
+        obs, rewards, dones, extras = self.env.step(actions.to(self.env.device))
+        obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
+        self.stats.add_step(rewards, dones, extras)
+        return obs, rewards, dones, extras
+
+    def _set_schedule(self, iteration: int) -> None:
+        if hasattr(self.env, "schedule"):
+            self.env.schedule.set_iteration(iteration)
+
     def _rollout(self, obs):
-        alg, env = self.alg, self.env
+        """One rollout into the algorithm's storage, with its current networks, and its returns."""
+        alg = self.alg
         with torch.inference_mode():
             for _ in range(self.preset.algo.num_steps_per_env):
-                actions = alg.act(obs)
-                obs, rewards, dones, extras = env.step(actions.to(env.device))
-                obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
+                obs, rewards, dones, extras = self._env_step(alg.act(obs))
                 alg.process_env_step(obs, rewards, dones, extras)
-                self.stats.add_step(rewards, dones, extras)
             alg.compute_returns(obs)
         return obs
+
+    def _collect(self, obs):
+        """This iteration's rollout, collected now (not during the last update)."""
+        self._set_schedule(self.iteration)
+        if self.worker is None:
+            return self._rollout(obs)
+        self.worker.sync(self.alg)
+        obs = self.worker.collect(obs, self._env_step, self.preset.algo.num_steps_per_env)
+        self.worker.storage = self.alg.swap_storage(self.worker.storage)
+        self.alg.prepare_rollout(obs, late=False)
+        return obs
+
+    def train_iteration(self, obs, rollout_ready: bool, prefetch: bool) -> tuple[Any, dict, IterationTimes]:
+        """One PPO iteration: collect its rollout unless `rollout_ready` (collected beside the last update), then
+        update. With `prefetch` (overlapped runs) the worker collects the next iteration's rollout meanwhile,
+        with the networks from before this update; the main thread first prepares this iteration's late rollout
+        (MoEPPO.prepare_rollout, a forward pass) beside the worker, then updates. Returns the last observation,
+        the losses and the times."""
+        start = time.perf_counter()
+        collect_s = 0.0
+        if not rollout_ready:
+            obs = self._collect(obs)
+            collect_s = time.perf_counter() - start
+        late = self._rollout_waiting
+        if late:  # the worker's storage becomes the learner's; the worker refills the other one
+            self.worker.storage = self.alg.swap_storage(self.worker.storage)
+            self._rollout_waiting = False
+        learn_start = time.perf_counter()
+        if prefetch:
+            if self.worker is None:
+                raise RuntimeError("prefetch needs overlapped collection (AlgoCfg.overlap_collection)")
+            # The env's per-step log of this iteration's rollout, before the worker adds the next one's.
+            self._env_means = self.stats.pop_log_means()
+            self.worker.sync(self.alg)
+            self._set_schedule(self.iteration + 1)
+            self.worker.start(obs, self._env_step, self.preset.algo.num_steps_per_env)
+        if late:
+            self.alg.prepare_rollout(obs, late=True)
+        losses = self.alg.update()
+        learn_s = time.perf_counter() - learn_start
+        if prefetch:
+            obs = self.worker.join()
+            collect_s = self.worker.last_collect_s
+            self._rollout_waiting = True
+        else:
+            self._env_means = self.stats.pop_log_means()
+        return obs, losses, IterationTimes(collect_s, learn_s, time.perf_counter() - start, prefetch)
+
+    def _checkpoint_due(self, iteration: int, total_iterations: int) -> bool:
+        return iteration % self.preset.save_interval == 0 or iteration == total_iterations
 
     def learn(self, total_iterations: int, progress: bool = True) -> None:
         if self.dist.is_main:
@@ -393,23 +475,24 @@ class Trainer:
         samples_per_it = self.num_envs * self.preset.algo.num_steps_per_env * self.dist.world_size
         bar = _progress(self.console, progress and self.dist.is_main)
         task = bar.add_task("train", total=total_iterations, completed=self.iteration) if bar else None
+        ready = False  # the storage holds this iteration's rollout (collected during the last update)
         try:
             while self.iteration < total_iterations:
-                if hasattr(self.env, "schedule"):
-                    self.env.schedule.set_iteration(self.iteration)
-                start = time.perf_counter()
-                obs = self._rollout(obs)
-                collect_time = time.perf_counter() - start
-                losses = self.alg.update()
-                learn_time = time.perf_counter() - start - collect_time
+                # Collect the next rollout during this update unless a checkpoint follows it: a checkpoint holds
+                # no rollout in flight, so the rollout after it is collected by its networks, as after a resume.
+                following = self.iteration + 1
+                prefetch = (self.worker is not None and following < total_iterations
+                            and not self._checkpoint_due(following, total_iterations))
+                obs, losses, times = self.train_iteration(obs, ready, prefetch)
+                ready = prefetch
                 self.iteration += 1
                 self.total_samples += samples_per_it
-                line = self._log(losses, collect_time, learn_time, samples_per_it)
+                line = self._log(losses, times, samples_per_it)
                 if bar is not None:
                     bar.update(task, completed=self.iteration)
                 if self.dist.is_main:
                     (bar.console if bar else self.console).print(line, highlight=False, soft_wrap=True)
-                if self.iteration % self.preset.save_interval == 0 or self.iteration == total_iterations:
+                if self._checkpoint_due(self.iteration, total_iterations):
                     self.save_checkpoint()
         finally:
             if bar is not None:
@@ -427,10 +510,11 @@ class Trainer:
         if hasattr(self.env, "close"):
             self.env.close()
 
-    def _log(self, losses: dict[str, float], collect_time: float, learn_time: float, samples: int) -> str:
+    def _log(self, losses: dict[str, float], times: IterationTimes, samples: int) -> str:
         it, stats, alg = self.iteration, self.stats, self.alg
-        fps = samples / (collect_time + learn_time)
-        env_means = stats.pop_log_means()
+        collect_time, learn_time = times.collect_s, times.learn_s
+        fps = samples / times.wall_s
+        env_means = self._env_means
         gate = alg.gate_usage.tolist() if alg.gate_usage is not None else []
         std = alg.actor.output_std.mean().item()
         height_cm = 100 * losses["height_mse"] ** 0.5 if "height_mse" in losses else None
@@ -449,6 +533,7 @@ class Trainer:
             w.add_scalar("Perf/samples_per_s", fps, it)
             w.add_scalar("Perf/collection_time", collect_time, it)
             w.add_scalar("Perf/learning_time", learn_time, it)
+            w.add_scalar("Perf/iteration_time", times.wall_s, it)
             if stats.mean_return is not None:
                 w.add_scalar("Train/mean_reward", stats.mean_return, it)
                 w.add_scalar("Train/mean_episode_length", statistics.fmean(stats.lengths), it)
@@ -463,7 +548,8 @@ class Trainer:
         gates = " ".join(f"{g:.2f}" for g in gate) or "n/a"
         depth = env_means.get("Curriculum/getup_depth")  # only with getup starts (the `reverse` route)
         depth = f" | getup depth {depth:.2f}" if depth is not None else ""
-        return (f"it {it:5d} | {fps / 1000:5.1f}k samples/s (collect {collect_time:.2f}s learn {learn_time:.2f}s) | "
+        phases = f"collect {collect_time:.2f}s {'beside' if times.overlapped else '+'} learn {learn_time:.2f}s"
+        return (f"it {it:5d} | {fps / 1000:5.1f}k samples/s ({phases}) | "
                 f"reward {reward} | success {success} unassisted {unassisted} | std {std:.2f} | "
                 f"height err {height} | gate [{gates}] | lr {alg.learning_rate:.1e}{depth}")
 
@@ -535,7 +621,7 @@ def parameter_digest(alg: MoEPPO) -> str:
 # AlgoCfg fields that change only speed, not what is learned: left out of a run's identity (resume either way).
 SPEED_ONLY_ALGO_FIELDS = ("torch_compile",)
 # AlgoCfg fields added after runs were started, with the value such runs used: an older config reads as that.
-ADDED_ALGO_FIELDS = {"l2c2_fraction": 1.0}
+ADDED_ALGO_FIELDS = {"l2c2_fraction": 1.0, "overlap_collection": False}
 
 
 def preset_identity(preset: Preset) -> dict[str, Any]:
@@ -613,6 +699,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--save-interval", type=int, default=None, help="checkpoint every K iterations")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads per process (default: the cores divided by the processes)")
+    parser.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=None,
+                        help="collect the next rollout while the update runs (AlgoCfg.overlap_collection; default: "
+                             "the preset's, on for cpu); part of a run's settings, so a resumed run keeps its own")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                         help="torch.compile the update's actor and critic (AlgoCfg.torch_compile), default on: ~25%% "
                              "faster updates; the first run on a machine compiles ~1 min (cached after); eager if it "
@@ -636,18 +725,24 @@ def resolve_run_args(args: argparse.Namespace) -> tuple[Preset, int, int]:
         preset = get_preset(args.preset) if args.preset else preset_from_dict(_with_added_fields(parent)["preset"])
         if args.stage is not None:
             preset = staged_preset(preset, args.stage)
+        if args.overlap is not None:
+            preset.algo.overlap_collection = args.overlap
         num_envs = args.num_envs or parent.get("num_envs")
         return preset, num_envs, args.seed if args.seed is not None else parent.get("seed", 0)
     if not args.resume:
-        return get_preset(args.preset or "cpu"), args.num_envs, args.seed if args.seed is not None else 0
+        preset = get_preset(args.preset or "cpu")
+        if args.overlap is not None:
+            preset.algo.overlap_collection = args.overlap
+        return preset, args.num_envs, args.seed if args.seed is not None else 0
     if not config_path.is_file():
         raise CheckpointError(f"{args.out}: nothing to resume (no config.json)")
     config = json.loads(config_path.read_text())
     saved = config["run"]
-    preset = preset_from_dict(saved["preset"])
+    preset = preset_from_dict(_with_added_fields(saved)["preset"])
     preset.save_interval = config.get("save_interval", preset.save_interval)
     for flag, given, stored in (("--preset", args.preset, preset.name), ("--num-envs", args.num_envs,
-                                saved["num_envs"]), ("--seed", args.seed, saved["seed"])):
+                                saved["num_envs"]), ("--seed", args.seed, saved["seed"]),
+                                ("--overlap", args.overlap, preset.algo.overlap_collection)):
         if given is not None and given != stored:
             raise CheckpointError(f"{config_path}: {flag} {given} does not match the run's {stored}")
     return preset, saved["num_envs"], saved["seed"]
