@@ -35,8 +35,8 @@ from fallrec.training.rl.presets import AlgoCfg
 OBS_GROUPS = {"actor": ["policy"], "critic": ["critic"]}
 HEIGHT_KEY = "height"  # obs group with the privileged base height (N, 1): the estimator's label
 # Upper bound of the importance weight pi_current / pi_behaviour of a late rollout's row. One update moves the
-# policy by KL ~ desired_kl (0.01), so weights spread ~ +-15 %; the bound only stops a rare outlier from
-# dominating a mini-batch (IMPALA's V-trace truncates its weights the same way, at 1).
+# policy by a KL of ~0.02 (measured, cpu preset), so weights spread ~ +-20 %; the bound only stops a rare outlier
+# from dominating a mini-batch (IMPALA's V-trace truncates its weights the same way, at 1).
 BEHAVIOUR_WEIGHT_CAP = 2.0
 
 
@@ -200,8 +200,8 @@ class MoEPPO(PPO):
                 weight = log_ratio.exp()
                 self._behaviour_weight = weight.clamp(max=BEHAVIOUR_WEIGHT_CAP)
                 self._late_terms = {"behaviour_weight": weight.mean(),
-                                       "behaviour_capped": (weight > BEHAVIOUR_WEIGHT_CAP).float().mean(),
-                                       "behaviour_kl": ((weight - 1) - log_ratio).mean()}  # k3 estimator of KL
+                                    "behaviour_capped": (weight > BEHAVIOUR_WEIGHT_CAP).float().mean(),
+                                    "behaviour_kl": ((weight - 1) - log_ratio).mean()}  # k3 estimator of KL
                 st.values.copy_(values.view_as(st.values))
                 st.actions_log_prob.copy_(log_prob)
                 params = self.actor.output_distribution_params
