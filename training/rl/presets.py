@@ -145,6 +145,12 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
     # 9900 for 260 iterations: the same plateau, docs/training.md; runs/wide-experts continues it.)
     "wide-experts": ("experts 128-64-32, grown from the parent's without changing its actions (Net2Net)",
                      {"policy.expert_hidden": (128, 64, 32)}),
+    # Why: the trained std sits at its upper bound (0.8 while lying, 0.24 upright), so PPO optimizes a very noisy
+    # policy while fallrec-eval runs its mean. Sampling the shipped 9700 at its training noise got 80.3 % on the
+    # selection trials (16.7 % fell after standing), at a quarter of it 95.25 %, its mean 95.33 %: the noise
+    # decides which stalls and falls training sees. Half the noise bound trains closer to the evaluated policy.
+    "quiet": ("action noise bound halved: std at most 0.4 (0.12 upright) instead of 0.8 (0.24)",
+              {"policy.std_range": (0.05, 0.4), "policy.init_std": 0.4}),
 }
 
 

@@ -548,7 +548,12 @@ class Trainer:
         gates = " ".join(f"{g:.2f}" for g in gate) or "n/a"
         depth = env_means.get("Curriculum/getup_depth")  # only with getup starts (the `reverse` route)
         depth = f" | getup depth {depth:.2f}" if depth is not None else ""
-        phases = f"collect {collect_time:.2f}s {'beside' if times.overlapped else '+'} learn {learn_time:.2f}s"
+        if times.overlapped:  # the next rollout was collected beside this update
+            phases = f"collect {collect_time:.2f}s beside learn {learn_time:.2f}s"
+        elif collect_time == 0.0:  # this rollout was collected beside the last update
+            phases = f"learn {learn_time:.2f}s, rollout collected beside the last one"
+        else:
+            phases = f"collect {collect_time:.2f}s + learn {learn_time:.2f}s"
         return (f"it {it:5d} | {fps / 1000:5.1f}k samples/s ({phases}) | "
                 f"reward {reward} | success {success} unassisted {unassisted} | std {std:.2f} | "
                 f"height err {height} | gate [{gates}] | lr {alg.learning_rate:.1e}{depth}")
