@@ -151,3 +151,8 @@ def test_the_overlap_flag_sets_new_runs_and_a_resume_keeps_the_runs_own(tmp_path
     assert not resolve_run_args(parse(["--out", str(tmp_path / "run"), "--resume"]))[0].algo.overlap_collection
     with pytest.raises(CheckpointError, match="--overlap True does not match the run's False"):
         resolve_run_args(parse(["--out", str(tmp_path / "run"), "--resume", "--overlap"]))
+    # a run started from a checkpoint is a new run: --overlap sets it, the stage keeps the parent's otherwise
+    checkpoint = str(tmp_path / "run" / "checkpoints" / "latest.pt")
+    child = ["--out", str(tmp_path / "child"), "--init-from", checkpoint]
+    assert resolve_run_args(parse([*child, "--overlap"]))[0].algo.overlap_collection
+    assert not resolve_run_args(parse(child))[0].algo.overlap_collection

@@ -230,6 +230,9 @@ def test_real_env_run_logs_unassisted_success_and_resumes_the_env_state(tmp_path
     first.learn(2)
     line = first._log({}, IterationTimes(1.0, 1.0, 2.0), 1)
     assert "unassisted" in line and first.stats.unassisted_success_rate is not None
+    assert "(collect 1.00s + learn 1.00s)" in line  # the progress line names how the rollout was collected
+    assert "beside learn" in first._log({}, IterationTimes(1.0, 1.0, 1.2, overlapped=True), 1)
+    assert "collected beside the last one" in first._log({}, IterationTimes(0.0, 1.0, 1.0, rollout_ready=True), 1)
     saved = first.env.state_dict()
     assert saved["schedule_iteration"] == 1
     first.close()
@@ -240,6 +243,18 @@ def test_real_env_run_logs_unassisted_success_and_resumes_the_env_state(tmp_path
     resumed.learn(3)
     assert "Train/unassisted_success" in tb_scalars(tmp_path)
     resumed.close()
+
+
+def test_progress_line_prints_its_brackets_as_text(tmp_path):
+    """The MLP ablation has no gate: its progress line says 'gate [n/a]', which rich would read as a markup tag."""
+    from rich.console import Console
+
+    preset = tiny_preset()
+    preset.policy.kind = "mlp"
+    console = Console(record=True, width=400)
+    Trainer(preset, tmp_path, 8, 0, env_factory=fake_env_factory, console=console, export_on_finish=False).learn(
+        1, progress=False)
+    assert "gate [n/a]" in console.export_text()
 
 
 def test_refuses_to_overwrite_a_run_without_resume(tmp_path):

@@ -69,3 +69,24 @@ def test_a_child_run_continues_its_parents_compute_time(tmp_path):
     main([str(parent), str(child), "--out", str(out)])
     page = out.read_text()
     assert "training compute (hours, 2 cores)" in page and '"name":"child"' in page
+
+
+def test_overlapped_iterations_count_their_wall_time_and_samples_follow_the_batch(tmp_path):
+    """An overlapped iteration collects beside its update, so its compute is its wall time, not collect + learn;
+    the samples axis uses each run's own batch (robots x steps), counted on from the parent's samples at a fork."""
+    import json
+
+    from fallrec.training.eval.training_curves import compute_hours, samples_at
+
+    w = SummaryWriter(str(tmp_path / "tb"))
+    for it in (11, 12):
+        w.add_scalar("Perf/collection_time", 1800.0, it)
+        w.add_scalar("Perf/learning_time", 1800.0, it)
+    w.add_scalar("Perf/iteration_time", 2160.0, 12)  # only iteration 12 logged its wall time
+    w.close()
+    assert compute_hours(read_curves(tmp_path)) == pytest.approx({11: 1.0, 12: 1.6})
+    assert samples_at(tmp_path, 100)(12) == 1200  # no config.json: the default batch
+    (tmp_path / "config.json").write_text(json.dumps({
+        "run": {"num_envs": 2048, "world_size": 1, "preset": {"algo": {"num_steps_per_env": 24}}},
+        "init_from": {"iteration": 10, "total_samples": 5000}}))
+    assert samples_at(tmp_path, 100)(12) == 5000 + 2 * 2048 * 24

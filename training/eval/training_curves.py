@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+from collections.abc import Callable
 from itertools import accumulate
 from pathlib import Path
 
@@ -25,10 +26,14 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 CURVES = (("Train/unassisted_success", "unassisted success (probe slice)"),
           ("Train/success_rate", "success rate (with training aids)"), ("Train/mean_reward", "mean episode return"))
-# Seconds per iteration, summed into the compute-time axis (pauses between iterations are not counted).
+# Seconds per iteration, summed into the compute-time axis (pauses between iterations are not counted): the
+# iteration's wall time where it was logged (an overlapped iteration takes less than its collect + learn, which
+# ran side by side), else collect + learn.
+WALL_TAG = "Perf/iteration_time"
 TIME_TAGS = ("Perf/collection_time", "Perf/learning_time")
 # Kept in curves.csv besides the plotted curves: what a reader of the campaign needs to see next to them.
-EXTRA_TAGS = ("Policy/mean_std", "Curriculum/assist_force_fraction", "Curriculum/randomization_scale", *TIME_TAGS)
+EXTRA_TAGS = ("Policy/mean_std", "Curriculum/assist_force_fraction", "Curriculum/randomization_scale", *TIME_TAGS,
+              WALL_TAG)
 CSV_NAME = "curves.csv"
 MAX_POINTS = 1500  # per line of the figure (the csv keeps every iteration)
 
@@ -66,26 +71,48 @@ def write_csv(curves: Curves, path: Path) -> None:
             w.writerow([s, *(f"{values[t][s]:.6g}" if s in values[t] else "" for t in tags)])
 
 
-def compute_hours(curves: Curves, start_iteration: int = 0, offset_h: float = 0.0) -> dict[int, float]:
-    """Iteration -> training compute (collect + learn) in hours since the run's first iteration, plus offset."""
+def iteration_seconds(curves: Curves) -> dict[int, float]:
+    """Iteration -> its training compute in seconds (WALL_TAG where logged, else the sum of TIME_TAGS)."""
     per_it: dict[int, float] = {}
     for tag in TIME_TAGS:
         for it, seconds in curves.get(tag, []):
-            if it > start_iteration:
-                per_it[it] = per_it.get(it, 0.0) + seconds
+            per_it[it] = per_it.get(it, 0.0) + seconds
+    per_it.update(curves.get(WALL_TAG, []))
+    return per_it
+
+
+def compute_hours(curves: Curves, start_iteration: int = 0, offset_h: float = 0.0) -> dict[int, float]:
+    """Iteration -> training compute in hours since the run's first iteration, plus offset."""
+    per_it = {it: seconds for it, seconds in iteration_seconds(curves).items() if it > start_iteration}
     steps = sorted(per_it)
     return {s: offset_h + h for s, h in zip(steps, accumulate(per_it[s] / 3600 for s in steps), strict=True)}
 
 
+def _config(run_dir: Path) -> dict:
+    config = run_dir / "config.json"
+    return json.loads(config.read_text()) if config.is_file() else {}
+
+
 def parent_of(run_dir: Path) -> tuple[Path, int] | None:
     """(parent run dir, fork iteration) of a run started --init-from, from its config.json."""
-    config = run_dir / "config.json"
-    if not config.is_file():
-        return None
-    init = json.loads(config.read_text()).get("init_from")
+    init = _config(run_dir).get("init_from")
     if not init or "iteration" not in init:
         return None
     return Path(init["checkpoint"]).parent.parent, int(init["iteration"])
+
+
+def samples_at(run_dir: Path, default_per_iteration: int) -> Callable[[int], float]:
+    """Iteration -> samples trained on, from the run's config.json: its batch (robots x steps x processes) per
+    iteration, counted on from the parent's samples at the fork for a run started --init-from. Without a
+    config.json, `default_per_iteration` from iteration 0."""
+    config = _config(run_dir)
+    run = config.get("run", {})
+    per_iteration = default_per_iteration
+    if "num_envs" in run and "preset" in run:
+        per_iteration = run["num_envs"] * run["preset"]["algo"]["num_steps_per_env"] * run.get("world_size", 1)
+    init = config.get("init_from") or {}
+    start_it, start_samples = int(init.get("iteration", 0)), float(init.get("total_samples", 0))
+    return lambda it: start_samples + (it - start_it) * per_iteration
 
 
 def time_axes(runs: dict[Path, Curves]) -> dict[Path, dict[int, float]]:
@@ -109,17 +136,19 @@ def time_axes(runs: dict[Path, Curves]) -> dict[Path, dict[int, float]]:
 
 
 def figure(runs: dict[Path, Curves], samples_per_iteration: int, title: str) -> go.Figure:
-    """Row 1 against samples, row 2 against training compute hours; one line per run."""
+    """Row 1 against samples, row 2 against training compute hours; one line per run. `samples_per_iteration`
+    is for runs without a config.json."""
     fig = make_subplots(rows=2, cols=len(CURVES), subplot_titles=[label for _, label in CURVES],
                         vertical_spacing=0.14)
     hours = time_axes(runs)
     for k, (run, curves) in enumerate(runs.items()):
         color = f"hsl({(210 + 140 * k) % 360}, 70%, 45%)"
+        samples = samples_at(run, samples_per_iteration)
         for col, (tag, _) in enumerate(CURVES, start=1):
             points = sorted(dict(curves.get(tag, [])).items())  # a resumed run rewrites steps: keep the newest
             points = points[::max(1, len(points) // MAX_POINTS)]  # a few MB of HTML otherwise, for no visible gain
             timed = [(hours[run][s], v) for s, v in points if s in hours[run]]
-            for row, xs, ys in ((1, [s * samples_per_iteration / 1e6 for s, _ in points], [v for _, v in points]),
+            for row, xs, ys in ((1, [samples(s) / 1e6 for s, _ in points], [v for _, v in points]),
                                 (2, [h for h, _ in timed], [v for _, v in timed])):
                 fig.add_trace(go.Scatter(x=xs, y=ys, mode="lines", name=run.name, legendgroup=run.name,
                                          line={"color": color}, showlegend=row == 1 and col == 1), row=row, col=col)
@@ -133,7 +162,8 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dirs", type=Path, nargs="+")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--samples-per-iteration", type=int, default=512 * 24)
+    p.add_argument("--samples-per-iteration", type=int, default=512 * 24,
+                   help="samples per iteration of a run without config.json (default: the cpu preset's)")
     p.add_argument("--csv", type=Path, help="also write the curves as a table (curves.csv of a handed-over run)")
     a = p.parse_args(argv)
     for run in a.run_dirs:

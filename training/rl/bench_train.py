@@ -109,7 +109,7 @@ def measure(
     collect_sps, e2e_sps = samples / collect_only_s, samples / e2e_iteration_s
     cpu = [statistics.fmean(r[k] for r in per_round_cpu) for k in range(3)]
     overlap: dict = {}
-    if per_round and len(per_round[0]) > 3:
+    if overlapped:
         overlap_s = statistics.fmean(r[3] for r in per_round)
         overlap = {
             "overlap_iteration_s": overlap_s,

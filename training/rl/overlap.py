@@ -27,6 +27,16 @@ from fallrec.training.rl.policy import UprightScaledGaussian
 from fallrec.training.rl.ppo import MoEPPO
 
 
+def collect_rollout(alg: MoEPPO, obs: TensorDict, step: Callable[[torch.Tensor], tuple], steps: int) -> TensorDict:
+    """Fill `alg`'s storage with `steps` transitions from `obs` using its networks; `step(actions)` advances the env
+    and returns (obs, rewards, dones, extras). Returns the last observation; returns are not computed here."""
+    with torch.inference_mode():
+        for _ in range(steps):
+            obs, rewards, dones, extras = step(alg.act(obs))
+            alg.process_env_step(obs, rewards, dones, extras)
+    return obs
+
+
 class RolloutWorker:
     def __init__(self, alg: MoEPPO, seed: int) -> None:
         # A shallow copy shares the algorithm's methods and hyper-parameters; networks, storage and the
@@ -53,16 +63,9 @@ class RolloutWorker:
             self.view.critic.load_state_dict(alg.critic.state_dict())
 
     def collect(self, obs: TensorDict, step: Callable[[torch.Tensor], tuple], steps: int) -> TensorDict:
-        """Fill the worker's storage with `steps` transitions from `obs`; `step(actions)` advances the env and
-        returns (obs, rewards, dones, extras). Returns the last observation (returns are not computed here:
-        `MoEPPO.prepare_rollout` does that with the learner's critic)."""
-        view = self.view
-        with torch.inference_mode():
-            for _ in range(steps):
-                actions = view.act(obs)
-                obs, rewards, dones, extras = step(actions)
-                view.process_env_step(obs, rewards, dones, extras)
-        return obs
+        """`collect_rollout` into the worker's storage with its networks (the returns are computed later by
+        `MoEPPO.prepare_rollout`, with the learner's critic)."""
+        return collect_rollout(self.view, obs, step, steps)
 
     def start(self, obs: TensorDict, step: Callable[[torch.Tensor], tuple], steps: int) -> None:
         """`collect` in a thread (torch ops, MuJoCo's rollout and numpy release the GIL)."""

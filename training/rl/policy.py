@@ -299,11 +299,20 @@ class MoEActorModel(MLPModel):
         self.last_output = self.mlp.forward_all(self.get_latent(obs))
         mean = self.last_output.actions
         if stochastic_output:
-            if isinstance(self.distribution, UprightScaledGaussian):
-                self.distribution.upright = observed_uprightness(obs)
-            self.distribution.update(mean)
+            self.update_distribution(mean, self.distribution_uprightness(obs))
             return self.distribution.sample()
         return self.distribution.deterministic_output(mean)
+
+    def distribution_uprightness(self, obs: TensorDict) -> torch.Tensor | None:
+        """What the action distribution's std depends on besides the mean: the observed uprightness of each row
+        for UprightScaledGaussian, None for a plain Gaussian."""
+        return observed_uprightness(obs) if isinstance(self.distribution, UprightScaledGaussian) else None
+
+    def update_distribution(self, mean: torch.Tensor, upright: torch.Tensor | None) -> None:
+        """The action distribution around `mean`; `upright` is `distribution_uprightness` of the same rows."""
+        if isinstance(self.distribution, UprightScaledGaussian):
+            self.distribution.upright = upright
+        self.distribution.update(mean)
 
     def estimator_parameters(self) -> list[nn.Parameter]:
         return list(self.mlp.estimator.parameters()) if self.mlp.estimator is not None else []

@@ -23,13 +23,7 @@ from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
 
 from fallrec.training.rl import aux_losses
-from fallrec.training.rl.policy import (
-    HeadOutput,
-    MoEActorModel,
-    PolicyCfg,
-    UprightScaledGaussian,
-    observed_uprightness,
-)
+from fallrec.training.rl.policy import HeadOutput, MoEActorModel, PolicyCfg
 from fallrec.training.rl.presets import AlgoCfg
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["critic"]}
@@ -191,10 +185,7 @@ class MoEPPO(PPO):
                 with self._autocast():
                     values = self.critic(obs).float()
                     head = self.actor.mlp.forward_all(self.actor.get_latent(obs))
-                distribution = self.actor.distribution
-                if isinstance(distribution, UprightScaledGaussian):
-                    distribution.upright = observed_uprightness(obs)
-                distribution.update(head.actions)
+                self.actor.update_distribution(head.actions, self.actor.distribution_uprightness(obs))
                 log_prob = self.actor.get_output_log_prob(actions).view_as(st.actions_log_prob)
                 log_ratio = log_prob - st.actions_log_prob
                 weight = log_ratio.exp()
@@ -244,9 +235,8 @@ class MoEPPO(PPO):
             first = torch.arange(self.num_mini_batches, device=self.device)[:, None] * mb_size
             next_rows = next_idx[(first + torch.arange(num_l2c2, device=self.device)).reshape(-1)]
             next_actor, next_critic = actor_all[next_rows], critic_all[next_rows]
-        # MoEActorModel.forward's input to UprightScaledGaussian: projected gravity is the last 3 values of "policy"
-        is_upright = isinstance(self.actor.distribution, UprightScaledGaussian)
-        upright = observed_uprightness(all_obs)[indices] if is_upright else None
+        upright = self.actor.distribution_uprightness(all_obs)  # as MoEActorModel.forward computes it
+        upright = upright[indices] if upright is not None else None
         height = all_obs[HEIGHT_KEY].reshape(-1).float()[indices] if HEIGHT_KEY in all_obs.keys() else None
         for _ in range(self.num_learning_epochs):
             for i in range(self.num_mini_batches):
@@ -354,9 +344,7 @@ class MoEPPO(PPO):
         head = HeadOutput(*(t[:b] if t is not None else None for t in out))
         values = values_all[:b]
         self.actor.last_output = head
-        if isinstance(self.actor.distribution, UprightScaledGaussian):
-            self.actor.distribution.upright = inputs.upright
-        self.actor.distribution.update(head.actions)  # no sample drawn: the update needs only log-probs
+        self.actor.update_distribution(head.actions, inputs.upright)  # no sample drawn: only log-probs are needed
         log_prob = self.actor.get_output_log_prob(batch.actions)
         if self.desired_kl is not None and self.schedule == "adaptive":
             terms["kl"] = torch.tensor(self._adapt_learning_rate(batch, self.actor.output_distribution_params))

@@ -35,7 +35,7 @@ import torch
 import torch.distributed as dist
 from rich.console import Console
 
-from fallrec.training.rl.overlap import RolloutWorker
+from fallrec.training.rl.overlap import RolloutWorker, collect_rollout
 from fallrec.training.rl.policy_io import (
     FORMAT_VERSION,
     TRAIN_FORMAT,
@@ -148,7 +148,8 @@ class IterationTimes:
     collect_s: float
     learn_s: float
     wall_s: float
-    overlapped: bool = False
+    overlapped: bool = False  # the next iteration's rollout was collected beside this update
+    rollout_ready: bool = False  # this iteration's rollout was collected beside the last update (collect_s 0)
 
 
 class EpisodeStats:
@@ -401,12 +402,9 @@ class Trainer:
 
     def _rollout(self, obs):
         """One rollout into the algorithm's storage, with its current networks, and its returns."""
-        alg = self.alg
+        obs = collect_rollout(self.alg, obs, self._env_step, self.preset.algo.num_steps_per_env)
         with torch.inference_mode():
-            for _ in range(self.preset.algo.num_steps_per_env):
-                obs, rewards, dones, extras = self._env_step(alg.act(obs))
-                alg.process_env_step(obs, rewards, dones, extras)
-            alg.compute_returns(obs)
+            self.alg.compute_returns(obs)
         return obs
 
     def _collect(self, obs):
@@ -454,7 +452,7 @@ class Trainer:
             self._rollout_waiting = True
         else:
             self._env_means = self.stats.pop_log_means()
-        return obs, losses, IterationTimes(collect_s, learn_s, time.perf_counter() - start, prefetch)
+        return obs, losses, IterationTimes(collect_s, learn_s, time.perf_counter() - start, prefetch, rollout_ready)
 
     def _checkpoint_due(self, iteration: int, total_iterations: int) -> bool:
         return iteration % self.preset.save_interval == 0 or iteration == total_iterations
@@ -491,7 +489,7 @@ class Trainer:
                 if bar is not None:
                     bar.update(task, completed=self.iteration)
                 if self.dist.is_main:
-                    (bar.console if bar else self.console).print(line, highlight=False, soft_wrap=True)
+                    (bar.console if bar else self.console).print(line, markup=False, highlight=False, soft_wrap=True)
                 if self._checkpoint_due(self.iteration, total_iterations):
                     self.save_checkpoint()
         finally:
@@ -550,7 +548,7 @@ class Trainer:
         depth = f" | getup depth {depth:.2f}" if depth is not None else ""
         if times.overlapped:  # the next rollout was collected beside this update
             phases = f"collect {collect_time:.2f}s beside learn {learn_time:.2f}s"
-        elif collect_time == 0.0:  # this rollout was collected beside the last update
+        elif times.rollout_ready:
             phases = f"learn {learn_time:.2f}s, rollout collected beside the last one"
         else:
             phases = f"collect {collect_time:.2f}s + learn {learn_time:.2f}s"
@@ -730,15 +728,14 @@ def resolve_run_args(args: argparse.Namespace) -> tuple[Preset, int, int]:
         preset = get_preset(args.preset) if args.preset else preset_from_dict(_with_added_fields(parent)["preset"])
         if args.stage is not None:
             preset = staged_preset(preset, args.stage)
-        if args.overlap is not None:
-            preset.algo.overlap_collection = args.overlap
         num_envs = args.num_envs or parent.get("num_envs")
-        return preset, num_envs, args.seed if args.seed is not None else parent.get("seed", 0)
-    if not args.resume:
-        preset = get_preset(args.preset or "cpu")
+        seed = args.seed if args.seed is not None else parent.get("seed", 0)
+    elif not args.resume:
+        preset, num_envs, seed = get_preset(args.preset or "cpu"), args.num_envs, args.seed or 0
+    if args.init_from is not None or not args.resume:  # a new run: --overlap sets it
         if args.overlap is not None:
             preset.algo.overlap_collection = args.overlap
-        return preset, args.num_envs, args.seed if args.seed is not None else 0
+        return preset, num_envs, seed
     if not config_path.is_file():
         raise CheckpointError(f"{args.out}: nothing to resume (no config.json)")
     config = json.loads(config_path.read_text())
