@@ -151,6 +151,10 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
     # decides which stalls and falls training sees. Half the noise bound trains closer to the evaluated policy.
     "quiet": ("action noise bound halved: std at most 0.4 (0.12 upright) instead of 0.8 (0.24)",
               {"policy.std_range": (0.05, 0.4), "policy.init_std": 0.4}),
+    # Why: `quiet` lifted the report trials from 94.9 to 96.3 % in 100 iterations (both kinds of failure fell);
+    # the next halving tests whether the trend goes on or the noise is now small enough.
+    "quieter": ("action noise bound quartered: std at most 0.2 (0.06 upright), for a `quiet` run",
+                {"policy.std_range": (0.05, 0.2), "policy.init_std": 0.2}),
 }
 
 
