@@ -14,7 +14,7 @@ from rsl_rl.storage import RolloutStorage
 
 from fallrec.training.rl import bench_train
 from fallrec.training.rl.ppo import ModelInputs, MoEPPO
-from fallrec.training.rl.presets import apply_overrides, get_preset
+from fallrec.training.rl.presets import apply_overrides, get_preset, parse_override
 from fallrec.training.rl.train import Trainer, _with_added_fields, preset_identity
 
 
@@ -208,8 +208,8 @@ def test_bench_train_is_registered_as_a_console_script():
 
 
 def test_set_takes_bools_as_written_and_rejects_a_value_of_the_wrong_type(capsys):
-    assert bench_train._parse_override("algo.bf16_autocast=true") == ("algo.bf16_autocast", True)
-    assert bench_train._parse_override("algo.use_l2c2=False") == ("algo.use_l2c2", False)
+    assert parse_override("algo.bf16_autocast=true") == ("algo.bf16_autocast", True)
+    assert parse_override("algo.use_l2c2=False") == ("algo.use_l2c2", False)
     preset = get_preset("cpu")
     apply_overrides(preset, {"algo.learning_rate": 1, "algo.bf16_autocast": True})
     assert preset.algo.learning_rate == 1.0 and isinstance(preset.algo.learning_rate, float)

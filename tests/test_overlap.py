@@ -156,3 +156,16 @@ def test_the_overlap_flag_sets_new_runs_and_a_resume_keeps_the_runs_own(tmp_path
     child = ["--out", str(tmp_path / "child"), "--init-from", checkpoint]
     assert resolve_run_args(parse([*child, "--overlap"]))[0].algo.overlap_collection
     assert not resolve_run_args(parse(child))[0].algo.overlap_collection
+
+
+def test_set_overrides_a_new_runs_preset_and_is_refused_on_resume(tmp_path):
+    parse = build_parser().parse_args
+    new = ["--out", str(tmp_path / "new"), "--preset", "mlp", "--set", "algo.l2c2_fraction=0.25", "--no-overlap"]
+    preset = resolve_run_args(parse(new))[0]
+    assert preset.algo.l2c2_fraction == 0.25 and not preset.algo.overlap_collection and preset.policy.kind == "mlp"
+    with pytest.raises(ValueError, match="no field 'algo.l2c3_fraction'"):
+        resolve_run_args(parse(["--out", str(tmp_path / "new"), "--set", "algo.l2c3_fraction=0.25"]))
+    run = overlapped_trainer(tmp_path / "run", save_interval=2, overlap=False)
+    run.learn(2, progress=False)
+    with pytest.raises(ValueError, match="new runs only"):
+        resolve_run_args(parse(["--out", str(tmp_path / "run"), "--resume", "--set", "algo.l2c2_fraction=0.25"]))

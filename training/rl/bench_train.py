@@ -23,7 +23,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as fallrec-train: idle threads sleep (shared machine)
 
 import argparse  # noqa: E402
-import ast
 import json
 import statistics
 import sys
@@ -34,7 +33,7 @@ from collections.abc import Callable
 import torch
 from rich.console import Console
 
-from fallrec.training.rl.presets import Preset, apply_overrides, get_preset
+from fallrec.training.rl.presets import Preset, apply_overrides, get_preset, parse_override
 from fallrec.training.rl.train import Trainer, default_env_factory, default_num_threads
 
 GOAL, STRETCH = 0.6, 0.8
@@ -165,18 +164,6 @@ class _Clock:
         self._wall, self._cpu = wall, cpu
 
 
-def _parse_override(text: str) -> tuple[str, object]:
-    path, sep, raw = text.partition("=")
-    if not sep or not path:
-        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE, got {text!r}")
-    if raw.lower() in ("true", "false"):  # JSON/shell spelling of a bool
-        return path, raw.lower() == "true"
-    try:
-        return path, ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
-        return path, raw  # a bare string
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fallrec-bench-train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -187,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: fallrec-train's)")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="AlgoCfg.torch_compile, default on as in fallrec-train (--no-compile: eager)")
-    p.add_argument("--set", dest="overrides", type=_parse_override, action="append", default=[],
+    p.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
                    metavar="FIELD=VALUE", help="override a preset field, e.g. algo.l2c2_fraction=1.0 (repeatable)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="also print the result dict as JSON (last)")
@@ -199,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         preset = get_preset(args.preset)
         apply_overrides(preset, dict(args.overrides))
-    except (ValueError, AttributeError) as err:
+    except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     preset.algo.torch_compile = args.compile

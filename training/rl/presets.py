@@ -4,6 +4,8 @@ ablations (Table III) are a base preset with one field flipped.
 
 from __future__ import annotations
 
+import argparse
+import ast
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
@@ -158,6 +160,19 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 
+def parse_override(text: str) -> tuple[str, Any]:
+    """'FIELD=VALUE' (a command line's --set) -> (dotted field path, value as a Python literal, else a string)."""
+    path, sep, raw = text.partition("=")
+    if not sep or not path:
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE, got {text!r}")
+    if raw.lower() in ("true", "false"):  # JSON/shell spelling of a bool
+        return path, raw.lower() == "true"
+    try:
+        return path, ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        return path, raw  # a bare string
+
+
 def apply_overrides(preset: Preset, overrides: dict[str, Any]) -> None:
     for path, value in overrides.items():
         if path.startswith("env."):
@@ -168,7 +183,7 @@ def apply_overrides(preset: Preset, overrides: dict[str, Any]) -> None:
         for part in parents:
             target = getattr(target, part)
         if not hasattr(target, leaf):
-            raise AttributeError(f"preset has no field {path!r}")
+            raise ValueError(f"preset has no field {path!r}")
         setattr(target, leaf, _checked_value(path, getattr(target, leaf), value))
 
 

@@ -49,8 +49,10 @@ from fallrec.training.rl.policy_io import (
 from fallrec.training.rl.ppo import MoEPPO
 from fallrec.training.rl.presets import (
     Preset,
+    apply_overrides,
     describe_presets,
     get_preset,
+    parse_override,
     preset_from_dict,
     preset_to_dict,
     staged_preset,
@@ -702,6 +704,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--save-interval", type=int, default=None, help="checkpoint every K iterations")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads per process (default: the cores divided by the processes)")
+    parser.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
+                        metavar="FIELD=VALUE", help="a new run: override a preset field after --preset/--stage, e.g. "
+                        "algo.l2c2_fraction=0.25 (repeatable; recorded in config.json, so a resume keeps it)")
     parser.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=None,
                         help="collect the next rollout while the update runs (AlgoCfg.overlap_collection; default: "
                              "the preset's, on for cpu); part of a run's settings, so a resumed run keeps its own")
@@ -732,10 +737,13 @@ def resolve_run_args(args: argparse.Namespace) -> tuple[Preset, int, int]:
         seed = args.seed if args.seed is not None else parent.get("seed", 0)
     elif not args.resume:
         preset, num_envs, seed = get_preset(args.preset or "cpu"), args.num_envs, args.seed or 0
-    if args.init_from is not None or not args.resume:  # a new run: --overlap sets it
+    if args.init_from is not None or not args.resume:  # a new run: --set and --overlap set it
+        apply_overrides(preset, dict(args.overrides))
         if args.overlap is not None:
             preset.algo.overlap_collection = args.overlap
         return preset, num_envs, seed
+    if args.overrides:
+        raise ValueError("--set changes a run's settings: it applies to new runs only, not to --resume")
     if not config_path.is_file():
         raise CheckpointError(f"{args.out}: nothing to resume (no config.json)")
     config = json.loads(config_path.read_text())
