@@ -76,6 +76,55 @@ def test_spline_interpolates_and_shifts():
 # ------------------------------------------------------------------------------------------------ sampler
 
 
+def test_capture_point_leads_the_base_by_its_velocity_on_flat_and_tilted_ground(env):
+    """capture_over_feet: |base - feet midpoint + v sqrt(h / g)| along the ground. Still, it is the base's own
+    distance; moving back towards the feet at the right speed, zero; the normal component of v is ignored."""
+    from fallrec.training.planner.cost import GRAVITY, HorizonFeatures
+
+    lay = env.layout
+    sensors = np.zeros((3, 1, lay.size))
+    sensors[:, 0, lay.quat] = (1.0, 0.0, 0.0, 0.0)
+    sensors[:, 0, lay.left_foot_pos], sensors[:, 0, lay.right_foot_pos] = (0.0, 0.05, 0.0), (0.0, -0.05, 0.0)
+    sensors[:, 0, lay.base_pos] = (0.1, 0.0, 0.3)
+    back = -0.1 / np.sqrt(0.3 / GRAVITY)
+    sensors[:, 0, lay.base_linvel] = [(0.0, 0.0, 0.0), (back, 0.0, 0.0), (back, 0.0, 2.0)]
+    targets = np.zeros((3, 1, env.num_actions))
+    flat = HorizonFeatures.from_sensors(sensors, lay, np.tile([0.0, 0.0, 1.0], (3, 1)), targets)
+    np.testing.assert_allclose(flat.capture_over_feet[:, 0], [0.1, 0.0, 0.0], atol=1e-12)
+    # Ground tilted about x: heights and the horizontal plane follow its normal.
+    normal = np.array([0.0, -np.sin(0.2), np.cos(0.2)])
+    tilted = HorizonFeatures.from_sensors(sensors[:1], lay, normal[None], targets[:1])
+    offset = np.array([0.1, 0.0, 0.3])
+    offset -= offset @ normal * normal
+    np.testing.assert_allclose(tilted.capture_over_feet[0, 0], np.linalg.norm(offset), atol=1e-12)
+    np.testing.assert_allclose(tilted.base_height[0, 0], np.array([0.1, 0.0, 0.3]) @ normal, atol=1e-12)
+
+
+def test_a_stand_that_still_moves_costs_less_than_a_still_squat(env):
+    """The holding terms are paid only near standing, so without a price on not standing a robot that has just
+    arrived, still moving, costs more than one staying in a deep squat, and the sampler would stay down."""
+    from fallrec.training.planner.cost import HorizonFeatures, StandingCost
+
+    robot, j = env.robot, env.num_actions
+    pose = np.tile(robot.default_pose, (2, 1, 1))
+    squat, stand = 0, 1
+    features = HorizonFeatures(
+        q=pose, dq=np.zeros((2, 1, j)), base_height=np.array([[0.21], [robot.target_base_height]]),
+        head_height=np.array([[0.35], [robot.target_head_height]]), uprightness=np.array([[0.9], [0.99]]),
+        base_linvel=np.array([[[0.0, 0.0, 0.0]], [[0.4, 0.0, 0.0]]]), gyro=np.array([[[0.0, 0.0, 0.0]], [[3.0, 0, 0]]]),
+        capture_over_feet=np.array([[0.0], [0.03 + 0.4 * np.sqrt(0.336 / 9.81)]]), feet_height=np.zeros((2, 1, 2)),
+        targets=pose + 0.2)
+    cost = StandingCost(robot)
+    terms = cost.terms(features)
+    np.testing.assert_allclose(terms["not_standing"][:, 0], 1.0 - cost.blend(features.base_height,
+                                                                          features.uprightness)[:, 0])
+    assert cost.blend(features.base_height, features.uprightness)[:, 0].tolist() == [0.0, 1.0]
+    total = cost(features)
+    assert total[stand] < total[squat], total
+    unpriced = StandingCost(robot, CostWeights(not_standing=(0.0, 0.0)))(features)  # seen on the way up: 0.3-0.5
+    assert unpriced[stand] > unpriced[squat], unpriced                              # m/s, 2-5 rad/s for seconds
+
+
 def test_sampling_improves_a_joint_target_objective(env):
     """Objective: the knees at 1.5 rad at the end of a short horizon. The nominal is always a candidate and
     the physics is deterministic, so rounds at one state never get worse; they must also get much better."""

@@ -3,10 +3,11 @@
 Every term has two weights, one for getting up and one for holding, mixed per time step by a smooth
 standing blend in [0, 1] (0 lying, 1 standing by env.standing()'s thresholds). Getting up pays for the head
 below the standing head height, the base away from the nominal base height (two-sided, so a plan that jumps or
-bounces costs as much as one that crouches), torso tilt and the base's horizontal distance from the feet;
-holding adds velocities, feet on the ground, the default pose and default joint targets. So a plan is paid
-first to rise and, once near standing, to go quiet in the default pose, with no switch anywhere for the
-sampler to trip over.
+bounces costs as much as one that crouches), torso tilt and the distance of the base's capture point from the
+feet (where the base would come to rest at its speed, so a stand drifting off its feet costs before it tips);
+holding adds velocities, feet on the ground, the default pose and default joint targets, and a flat price on
+not standing keeps a stand that still moves cheaper than a squat. So a plan is paid first to rise and, once
+near standing, to go quiet in the default pose, with no switch anywhere for the sampler to trip over.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import numpy as np
 
 from fallrec.training.sim.robot import RobotDescription
 from fallrec.training.sim.snapshot import SensorLayout, projected_gravity
+
+GRAVITY = 9.81  # m/s^2
 
 
 @dataclass
@@ -31,7 +34,8 @@ class HorizonFeatures:
     uprightness: np.ndarray
     base_linvel: np.ndarray
     gyro: np.ndarray
-    base_over_feet: np.ndarray    # horizontal distance of the base from the midpoint of the feet, m
+    # Horizontal distance from the midpoint of the feet to the base's capture point (base + v sqrt(h / g)), m.
+    capture_over_feet: np.ndarray
     feet_height: np.ndarray       # (B, T, 2) above the robot's ground
     targets: np.ndarray           # (B, T, J) joint targets the candidate applied
 
@@ -44,14 +48,21 @@ class HorizonFeatures:
             return np.einsum("btk,bk->bt", p, normal)
 
         base, lf, rf = (sensors[..., s] for s in (layout.base_pos, layout.left_foot_pos, layout.right_foot_pos))
-        offset = base - 0.5 * (lf + rf)
-        offset -= np.einsum("btk,bk->bt", offset, normal)[..., None] * n
+
+        def horizontal(v: np.ndarray) -> np.ndarray:  # the component along the ground
+            return v - np.einsum("btk,bk->bt", v, normal)[..., None] * n
+
+        offset = horizontal(base - 0.5 * (lf + rf))
+        base_height, velocity = height(base), horizontal(sensors[..., layout.base_linvel])
+        # Linear inverted pendulum: a base moving at v over the feet comes to rest v * sqrt(h / g) further on.
+        capture = offset + velocity * np.sqrt(np.maximum(base_height, 0.0) / GRAVITY)[..., None]
         return cls(
-            q=sensors[..., layout.q], dq=sensors[..., layout.dq], base_height=height(base),
+            q=sensors[..., layout.q], dq=sensors[..., layout.dq], base_height=base_height,
             head_height=height(sensors[..., layout.head_pos]),
             uprightness=-projected_gravity(sensors[..., layout.quat])[..., 2],
             base_linvel=sensors[..., layout.base_linvel], gyro=sensors[..., layout.gyro],
-            base_over_feet=np.linalg.norm(offset, axis=-1), feet_height=np.stack([height(lf), height(rf)], -1),
+            capture_over_feet=np.linalg.norm(capture, axis=-1),
+            feet_height=np.stack([height(lf), height(rf)], -1),
             targets=targets)
 
 
@@ -73,8 +84,10 @@ class CostWeights:
     base_height: Pair = (1.0, 1.0)
     # Low while getting up: rising from a squat needs a forward lean (at 1.0, more robots stayed sitting).
     uprightness: Pair = (0.3, 1.0)
-    # Feet under the base: the step out of sitting (without it the sampler sat at u ~ 0.6 for seconds).
-    base_over_feet: Pair = (2.0, 2.0)        # per m
+    # Feet under the base's capture point: the step out of sitting (with the base alone over the feet and no
+    # velocity the sampler sat at u ~ 0.6 for seconds), and a stand that does not drift off its feet (with the
+    # base alone, robots that stood still moving at 0.3-0.5 m/s walked off their feet and fell).
+    capture_point: Pair = (2.0, 4.0)         # per m
     # A little damping while getting up too: without it robots hopped about half-upright at 5-10 rad/s.
     angular_velocity: Pair = (0.003, 0.02)   # per (rad/s)^2
     base_velocity: Pair = (0.0, 0.5)         # per (m/s)^2
@@ -84,6 +97,9 @@ class CostWeights:
     # The joint targets themselves back to the default pose: without it the sampler's noise random-walks the
     # targets of a standing robot wherever the other terms do not care (and it slowly tips over).
     default_targets: Pair = (0.0, 2.0)       # per rad^2, mean over joints
+    # 1 - blend: a flat price on not standing. The holding terms above are paid only near standing, so a stand
+    # that still moves can cost as much as a deep squat (~0.7 each); this keeps standing the cheaper side.
+    not_standing: Pair = (1.0, 1.0)
     # The blend ramps from 0 to 1 between these base heights (m) and uprightness values, both smoothsteps.
     # Its top ends at env.standing()'s thresholds (0.28 m, 0.9), so a robot counted as standing is held.
     blend_height: Pair = (0.22, 0.28)
@@ -108,21 +124,22 @@ class CostWeights:
                 raise ValueError(f"cost.{f.name} must be (getting up, holding) weights >= 0, got {v}")
 
 
-# Term name -> its residual (B, T) of HorizonFeatures given the robot.
-Term = Callable[[HorizonFeatures, RobotDescription], np.ndarray]
+# Term name -> its residual (B, T) of HorizonFeatures, given the robot and the standing blend (B, T).
+Term = Callable[[HorizonFeatures, RobotDescription, np.ndarray], np.ndarray]
 TERMS: dict[str, Term] = {
-    "head_height": lambda f, r: np.maximum(r.target_head_height - f.head_height, 0.0) / r.target_head_height,
-    "base_height": lambda f, r: np.abs(f.base_height - r.target_base_height) / r.target_base_height,
+    "head_height": lambda f, r, b: np.maximum(r.target_head_height - f.head_height, 0.0) / r.target_head_height,
+    "base_height": lambda f, r, b: np.abs(f.base_height - r.target_base_height) / r.target_base_height,
     # Tilt angle / pi, not 1 - cos(tilt): that is flat near upright (25 deg of lean cost 0.09), too weak to
     # get the last bit of the way to env.standing()'s 0.9. Its getting-up weight is low (CostWeights).
-    "uprightness": lambda f, r: np.arccos(np.clip(f.uprightness, -1.0, 1.0)) / np.pi,
-    "base_over_feet": lambda f, r: f.base_over_feet,
-    "angular_velocity": lambda f, r: (f.gyro ** 2).sum(-1),
-    "base_velocity": lambda f, r: (f.base_linvel ** 2).sum(-1),
-    "joint_velocity": lambda f, r: (f.dq ** 2).mean(-1),
-    "feet_grounded": lambda f, r: np.maximum(f.feet_height, 0.0).mean(-1),
-    "default_pose": lambda f, r: ((f.q - r.default_pose) ** 2).mean(-1),
-    "default_targets": lambda f, r: ((f.targets - r.default_pose) ** 2).mean(-1),
+    "uprightness": lambda f, r, b: np.arccos(np.clip(f.uprightness, -1.0, 1.0)) / np.pi,
+    "capture_point": lambda f, r, b: f.capture_over_feet,
+    "angular_velocity": lambda f, r, b: (f.gyro ** 2).sum(-1),
+    "base_velocity": lambda f, r, b: (f.base_linvel ** 2).sum(-1),
+    "joint_velocity": lambda f, r, b: (f.dq ** 2).mean(-1),
+    "feet_grounded": lambda f, r, b: np.maximum(f.feet_height, 0.0).mean(-1),
+    "default_pose": lambda f, r, b: ((f.q - r.default_pose) ** 2).mean(-1),
+    "default_targets": lambda f, r, b: ((f.targets - r.default_pose) ** 2).mean(-1),
+    "not_standing": lambda f, r, b: 1.0 - b,
 }
 
 
@@ -145,7 +162,7 @@ class StandingCost:
         for name, fn in TERMS.items():
             up, hold = getattr(self.weights, name)
             if up or hold:
-                out[name] = ((1.0 - b) * up + b * hold) * fn(f, self.robot)
+                out[name] = ((1.0 - b) * up + b * hold) * fn(f, self.robot, b)
         return out
 
     def __call__(self, f: HorizonFeatures) -> np.ndarray:

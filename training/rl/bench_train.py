@@ -126,7 +126,7 @@ def measure(
         "threads": torch.get_num_threads(),
         "torch_compile": preset.algo.torch_compile,
         "l2c2_fraction": preset.algo.l2c2_fraction,
-        "overlap_collection": bool(overlap),
+        "overlap_collection": overlapped,
         "warmup_iterations": warmup,
         "warmup_s": warmup_s,
         "rounds": rounds,
