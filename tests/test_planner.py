@@ -103,7 +103,7 @@ def test_capture_point_leads_the_base_by_its_velocity_on_flat_and_tilted_ground(
 def test_a_stand_that_still_moves_costs_less_than_a_still_squat(env):
     """The holding terms are paid only near standing, so without a price on not standing a robot that has just
     arrived, still moving, costs more than one staying in a deep squat, and the sampler would stay down."""
-    from fallrec.training.planner.cost import HorizonFeatures, StandingCost
+    from fallrec.training.planner.cost import GRAVITY, HorizonFeatures, StandingCost
 
     robot, j = env.robot, env.num_actions
     pose = np.tile(robot.default_pose, (2, 1, 1))
@@ -112,8 +112,8 @@ def test_a_stand_that_still_moves_costs_less_than_a_still_squat(env):
         q=pose, dq=np.zeros((2, 1, j)), base_height=np.array([[0.21], [robot.target_base_height]]),
         head_height=np.array([[0.35], [robot.target_head_height]]), uprightness=np.array([[0.9], [0.99]]),
         base_linvel=np.array([[[0.0, 0.0, 0.0]], [[0.4, 0.0, 0.0]]]), gyro=np.array([[[0.0, 0.0, 0.0]], [[3.0, 0, 0]]]),
-        capture_over_feet=np.array([[0.0], [0.03 + 0.4 * np.sqrt(0.336 / 9.81)]]), feet_height=np.zeros((2, 1, 2)),
-        targets=pose + 0.2)
+        capture_over_feet=np.array([[0.0], [0.03 + 0.4 * np.sqrt(robot.target_base_height / GRAVITY)]]),
+        feet_height=np.zeros((2, 1, 2)), targets=pose + 0.2)
     cost = StandingCost(robot)
     terms = cost.terms(features)
     np.testing.assert_allclose(terms["not_standing"][:, 0], 1.0 - cost.blend(features.base_height,

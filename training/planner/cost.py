@@ -50,7 +50,7 @@ class HorizonFeatures:
         base, lf, rf = (sensors[..., s] for s in (layout.base_pos, layout.left_foot_pos, layout.right_foot_pos))
 
         def horizontal(v: np.ndarray) -> np.ndarray:  # the component along the ground
-            return v - np.einsum("btk,bk->bt", v, normal)[..., None] * n
+            return v - height(v)[..., None] * n
 
         offset = horizontal(base - 0.5 * (lf + rf))
         base_height, velocity = height(base), horizontal(sensors[..., layout.base_linvel])
