@@ -452,7 +452,8 @@ def test_bad_dagger_inputs_are_named_in_one_line(dagger_run, tmp_path, capsys):
     assert "already exists" in error()
     # The CLI: exit 2, one line on stderr, before any simulation.
     for argv, message in ((["--beta", "2"], "must lie in [0, 1]"), (["--rounds", "0"], "--rounds must be >= 1"),
-                          (["--threads", "0"], "--threads must be >= 1")):
+                          (["--threads", "0"], "--threads must be >= 1"),
+                          (["--torch-threads", "0"], "--torch-threads must be >= 1")):
         assert bc.main(["dagger", "--data", str(data_path), "--init", str(init), "--out", str(tmp_path / "c.pt"),
                         *argv]) == 2
         err = capsys.readouterr().err

@@ -28,3 +28,21 @@ def test_count_steps_counts_runs_and_never_stood_trials_are_left_out():
     feet = np.zeros((2, 10, 2, 2))
     out = analyse(feet, np.array([3, -1]), np.ones((2, 10), bool), 0.02)
     assert out["steps"].tolist() == [0] and len(out["travel_cm"]["0-0.5 s after"]) == 1
+
+
+def test_rise_reports_the_split_at_the_first_stand_and_the_travel_after_the_rise():
+    from tools.catch_steps import rise
+
+    dt, steps, t_stand = 0.02, 200, 50
+    height = np.minimum(0.2 + 0.002 * np.arange(steps), 0.34)[None]     # 0.30 at the stand, 0.32 at step 60
+    feet = np.zeros((1, steps, 2, 2))
+    feet[0, :, 0, 1] = np.maximum(0.21 - 0.01 * np.clip(np.arange(steps) - t_stand, 0, None), 0.06)
+    feet[0, :, 1, 1] = -feet[0, :, 0, 1]           # a 42 cm split closing 2 cm per step, to 12 cm at step 65
+    base = np.zeros((1, steps, 2))
+    base[0, 100:, 0] = 0.05                         # the base moves 5 cm later, after the rise
+    out = rise(height, base, feet, np.array([t_stand]), np.ones((1, steps), bool), dt, top=0.32)
+    assert out["width_0.0"][0] == pytest.approx(0.42) and out["width_2.0"][0] == pytest.approx(0.12)
+    assert out["width_0.1"][0] == pytest.approx(0.32)
+    assert out["height"][0] == pytest.approx(0.30) and out["t_top"][0] == pytest.approx(0.2)
+    assert out["feet_rise"][0] == pytest.approx(20.0) and out["feet_after"][0] == pytest.approx(10.0)
+    assert out["base_rise"][0] == pytest.approx(0.0) and out["base_after"][0] == pytest.approx(5.0)

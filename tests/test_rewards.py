@@ -122,6 +122,20 @@ def test_standing_foot_speed_costs_foot_motion_in_stage_three_only():
     assert {t.name: t.weight for t in REWARD_TERMS}["standing_foot_speed"] == 0.0  # off in the paper's reward
 
 
+def test_stance_width_costs_a_split_as_the_base_rises():
+    from fallrec.training.sim.rewards import REWARD_TERMS, stance_width_penalty
+
+    r = load_robot()
+    h2, h3 = r.stage2_base_height, r.stage3_base_height
+    feet_y = np.array([0.06, 0.21, 0.21, 0.21, 0.21])   # half the distance: 12 cm apart, then a 42 cm split
+    height = np.array([h3, h3 + 0.05, h3, 0.5 * (h2 + h3), h2 - 0.02])
+    s, _ = _snapshot(n=5, base_height=height, left_foot_pos=np.stack([np.zeros(5), feet_y, np.zeros(5)], 1),
+                     right_foot_pos=np.stack([np.zeros(5), -feet_y, np.zeros(5)], 1))
+    excess = 0.42 - r.stance_width_max
+    np.testing.assert_allclose(stance_width_penalty(_inputs(s, r)), [0.0, excess, excess, 0.5 * excess, 0.0])
+    assert {t.name: t.weight for t in REWARD_TERMS}["stance_width"] == 0.0  # off in the paper's reward
+
+
 def test_smooth_stage_switches_the_foot_speed_cost_on_in_the_env():
     import torch
     from conftest import small_env_cfg

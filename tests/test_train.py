@@ -374,6 +374,21 @@ def test_init_from_and_stage_reject_bad_input(tmp_path):
     assert not (tmp_path / "c" / "checkpoints" / "latest.pt").exists()
 
 
+def test_iterations_below_the_start_are_refused_before_anything_is_written(tmp_path, capsys):
+    run = tmp_path / "p"
+    Trainer(tiny_preset(), run, 8, 0, env_factory=fake_env_factory, export_on_finish=False).learn(3)
+    ckpt = str(run / "checkpoints" / "latest.pt")
+    # A stage run counts on from its parent's iteration: --iterations 2 from iteration 3 would train nothing.
+    assert main(["--init-from", ckpt, "--stage", "polish", "--iterations", "2", "--out", str(tmp_path / "c")]) == 2
+    said = capsys.readouterr().out
+    assert "is not beyond" in said and "--iterations 5" in said
+    assert not (tmp_path / "c").exists()
+    assert main(["--init-from", ckpt, "--iterations", "3", "--out", str(tmp_path / "c")]) == 2
+    assert main(["--resume", "--iterations", "2", "--out", str(run)]) == 2
+    assert "is below" in capsys.readouterr().out
+    assert read_checkpoint(run / "checkpoints" / "latest.pt", "fallrec-train")["iteration"] == 3
+
+
 def test_export_of_a_checkpoint_matches_the_runs_own_export(tmp_path):
     run = tmp_path / "run"
     Trainer(tiny_preset(), run, 8, 0, env_factory=fake_env_factory).learn(2)  # exports policy.pt on finish

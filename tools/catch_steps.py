@@ -26,6 +26,8 @@ from fallrec.training.sim.trials import first_true
 STEP_SPEED = 0.25  # m/s: a foot faster than this is stepping (0.5 cm per 20 ms control step)
 WINDOWS = (("rise: 1 s before", -1.0, 0.0), ("0-0.5 s after", 0.0, 0.5), ("0.5-2 s after", 0.5, 2.0),
            ("2 s after to the end", 2.0, np.inf))
+WIDTH_LAGS = (0.0, 0.1, 0.5, 2.0)  # s after the first stand at which the feet's distance is reported
+RISE_TOP = 0.95  # the rise ends when the base first reaches this fraction of its target height
 
 
 def foot_speed(feet_xy: np.ndarray, dt: float) -> np.ndarray:
@@ -52,6 +54,37 @@ def analyse(feet_xy: np.ndarray, t_stand: np.ndarray, valid: np.ndarray, dt: flo
     after = (t > 0) & valid
     steps = sum(count_steps((speed[:, :, f] > STEP_SPEED) & after) for f in range(2))[stood]
     return {"travel_cm": travel, "steps": steps, "speed": speed[stood], "t": t[stood]}
+
+
+def rise(base_height: np.ndarray, base_xy: np.ndarray, feet_xy: np.ndarray, t_stand: np.ndarray,
+         valid: np.ndarray, dt: float, top: float) -> dict:
+    """Per trial that stood: the base at the first stand (height, horizontal speed over the next 0.1 s), the time
+    from the first stand until the base first reaches `top` (the end of the rise), the feet's and the base's
+    horizontal travel (cm) from the first stand to that moment and from it to 2 s after the first stand, and the
+    horizontal distance between the feet at WIDTH_LAGS after the first stand.
+    Tests the reading that the catch steps are the end of a lunge: the base still rising and moving sideways."""
+    stood = np.flatnonzero(t_stand >= 0)
+    steps_01, steps_2 = max(1, round(0.1 / dt)), round(2.0 / dt)
+    feet_speed = foot_speed(feet_xy, dt).sum(-1) * valid
+    base_speed = np.linalg.norm(np.diff(base_xy, axis=1), axis=-1) / dt
+    base_speed = np.concatenate([np.zeros_like(base_speed[:, :1]), base_speed], axis=1) * valid
+    out = {k: [] for k in ("height", "base_speed", "t_top", "feet_rise", "feet_after", "base_rise", "base_after",
+                           *(f"width_{lag}" for lag in WIDTH_LAGS))}
+    width = np.linalg.norm(feet_xy[:, :, 0] - feet_xy[:, :, 1], axis=-1)
+    for i in stood:
+        t0 = t_stand[i]
+        end = min(t0 + steps_2, base_height.shape[1])
+        reached = np.flatnonzero((base_height[i, t0:end] >= top) & valid[i, t0:end])
+        t_top = t0 + (reached[0] if reached.size else end - t0)
+        out["height"].append(base_height[i, t0])
+        out["base_speed"].append(base_speed[i, t0 + 1:t0 + 1 + steps_01].mean() if t0 + 1 < end else np.nan)
+        for lag in WIDTH_LAGS:
+            out[f"width_{lag}"].append(width[i, min(t0 + round(lag / dt), base_height.shape[1] - 1)])
+        out["t_top"].append((t_top - t0) * dt if reached.size else np.nan)
+        for name, v in (("feet", feet_speed), ("base", base_speed)):
+            out[f"{name}_rise"].append(v[i, t0 + 1:t_top + 1].sum() * dt * 100.0)
+            out[f"{name}_after"].append(v[i, t_top + 1:end].sum() * dt * 100.0)
+    return {k: np.asarray(v, float) for k, v in out.items()}
 
 
 def profile(speed: np.ndarray, t: np.ndarray, dt: float, lo: float = -1.5, hi: float = 4.0):
@@ -87,6 +120,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  feet travel {name:>22}: median {np.median(v):6.1f} cm, p90 {np.percentile(v, 90):6.1f} cm")
         print(f"  steps after standing (a foot > {STEP_SPEED} m/s): median {np.median(a['steps']):.0f}, "
               f"p90 {np.percentile(a['steps'], 90):.0f}")
+        r = rise(traj.base_height, traj.base_xy, traj.feet_xy, t_stand, traj.valid, traj.dt,
+                 RISE_TOP * batch.env.robot.target_base_height)
+        print(f"  at the first stand: base height median {np.median(r['height']) * 100:.1f} cm, horizontal base "
+              f"speed over the next 0.1 s median {np.median(r['base_speed']):.2f} m/s "
+              f"(p90 {np.percentile(r['base_speed'], 90):.2f})")
+        print("  distance between the feet after the first stand: " + ", ".join(
+            f"{lag:.1f} s {np.median(r[f'width_{lag}']) * 100:.1f} cm" for lag in WIDTH_LAGS) + " (median)")
+        reached = np.isfinite(r["t_top"])
+        print(f"  base reaches {RISE_TOP:.0%} of its target height within 2 s in {reached.sum()} of {reached.size}; "
+              f"median {np.nanmedian(r['t_top']):.2f} s after the first stand")
+        for part, label in (("rise", "first stand -> top of the rise"), ("after", "top of the rise -> 2 s")):
+            print(f"  {label:>31}: feet travel median {np.median(r['feet_' + part]):5.1f} cm, base travel median "
+                  f"{np.median(r['base_' + part]):5.1f} cm")
         curves.append((controller.name, *profile(a["speed"], a["t"], traj.dt)))
     if args.out is not None:
         import plotly.graph_objects as go

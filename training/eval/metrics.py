@@ -40,6 +40,7 @@ class Trajectory(TrialRecord):
     tau: np.ndarray           # (N, T, J) joint torques, Nm
     feet_xy: np.ndarray       # (N, T, 2, 2) [left, right] horizontal foot positions, m
     gate_weights: np.ndarray | None = None  # (N, T, E) MoE gate weights, None without MoE
+    base_xy: np.ndarray | None = None       # (N, T, 2) horizontal base position, m (tools/catch_steps)
 
     @property
     def num_trials(self) -> int:

@@ -266,6 +266,7 @@ def run_batch(env, controller: Controller, cfg: EvalCfg, postures: tuple[str, ..
     j = env.num_actions
     rec = {k: np.zeros((n, steps, j), np.float32) for k in ("q", "dq", "tau")}
     feet = np.zeros((n, steps, 2, 2), np.float32)
+    base_xy = np.zeros((n, steps, 2), np.float32)
     gates: list = [None, None]  # [the last step's gate weights, (n, steps, E) once a gate exists]
     crit = env.criteria
     pushes = PushState(n, steps) if cfg.push_mps else None
@@ -278,6 +279,7 @@ def run_batch(env, controller: Controller, cfg: EvalCfg, postures: tuple[str, ..
     def record(t: int, s, alive: np.ndarray) -> None:
         rec["q"][:, t], rec["dq"][:, t], rec["tau"][:, t] = s.q[:n], s.dq[:n], s.tau[:n]
         feet[:, t, 0], feet[:, t, 1] = s.left_foot_pos[:n, :2], s.right_foot_pos[:n, :2]
+        base_xy[:, t] = s.base_pos[:n, :2]
         if gates[0] is not None:
             if gates[1] is None:
                 gates[1] = np.zeros((n, steps, gates[0].shape[1]), np.float32)
@@ -289,7 +291,8 @@ def run_batch(env, controller: Controller, cfg: EvalCfg, postures: tuple[str, ..
             progress()
 
     trial = run_trials(env, act, n, steps, record, times)
-    traj = Trajectory(**vars(trial), q=rec["q"], dq=rec["dq"], tau=rec["tau"], feet_xy=feet, gate_weights=gates[1])
+    traj = Trajectory(**vars(trial), q=rec["q"], dq=rec["dq"], tau=rec["tau"], feet_xy=feet, gate_weights=gates[1],
+                      base_xy=base_xy)
     window_end = pushes.first_push if pushes is not None else np.full(n, steps)
     return traj, window_end, pushes, conditions
 

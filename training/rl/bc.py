@@ -59,7 +59,7 @@ from fallrec.training.rl.presets import Preset, get_preset, preset_identity
 from fallrec.training.sim.config import EnvCfg, env_cfg_from_overrides
 from fallrec.training.sim.env import FallRecoveryEnv
 from fallrec.training.sim.resets import FALLEN_POSTURES
-from fallrec.training.sim.trials import TrialRecord, reset_to_postures, stand_then_fall
+from fallrec.training.sim.trials import HeldStand, StepTimes, reset_to_postures, run_trials, stand_then_fall
 from fallrec.training.sim.trials import first_stand_s as first_stand_time
 
 DATASET_FORMAT = "fallrec-bc-dataset"
@@ -211,42 +211,36 @@ def record_dataset(preset: Preset, robots: int, seconds: float, seed: int = 0, h
         env.close()
         raise BCError(f"planner: {err}") from None
     steps = max(1, int(round(seconds / env.step_dt)))
-    hold = max(1, int(round(hold_s / env.step_dt)))
-    height, upright = np.zeros((robots, steps), np.float32), np.zeros((robots, steps), np.float32)
-    valid = np.zeros((robots, steps), bool)
-    alive = np.ones(robots, bool)        # not reset by the env (unstable physics) so far
-    run = np.zeros(robots, np.int64)     # control steps standing without a break
-    done = np.full(robots, -1)           # steps recorded once the hold is complete (its end, exclusive)
+    held = HeldStand(robots, max(1, int(round(hold_s / env.step_dt))))
     rows: list[tuple[np.ndarray, int, dict[str, np.ndarray], np.ndarray]] = []
     obs = env.get_observations()
     layout = obs_layout(env, obs)
-    t0, act_s = time.perf_counter(), 0.0
+    times = StepTimes()
+
+    def act(obs):
+        active = held.active
+        chosen = planner.act(active).astype(np.float32)
+        actions = np.zeros((robots, env.num_actions), np.float32)  # robots done hold the default pose
+        actions[active] = chosen
+        rows.append((active, len(rows), {g: obs[g].numpy()[active].copy() for g in GROUPS}, chosen))
+        return torch.from_numpy(actions)
+
+    def on_step(t, s, alive) -> bool:
+        finished = held.update(t, env.standing(s), alive)
+        if (t + 1) % 50 == 0:
+            log(f"  {(t + 1) * env.step_dt:4.1f} s: {int((held.done > 0).sum())}/{robots} held {hold_s:g} s")
+        return finished
+
+    t0 = time.perf_counter()
     try:
-        for t in range(steps):
-            active = ids[(done < 0) & alive]
-            if not len(active):
-                break
-            start = time.perf_counter()
-            chosen = planner.act(active).astype(np.float32)
-            act_s += time.perf_counter() - start
-            actions = np.zeros((robots, env.num_actions), np.float32)  # robots done hold the default pose
-            actions[active] = chosen
-            rows.append((active, t, {g: obs[g].numpy()[active].copy() for g in GROUPS}, chosen))
-            obs, _, dones, _ = env.step(torch.from_numpy(actions))
-            alive &= ~dones.numpy()
-            s = env.snapshot
-            height[:, t], upright[:, t], valid[:, t] = s.base_height, s.uprightness, alive
-            run = np.where(env.standing() & alive, run + 1, 0)
-            done[(done < 0) & (run >= hold)] = t + 1
-            if (t + 1) % 50 == 0:
-                log(f"  {(t + 1) * env.step_dt:4.1f} s: {int((done > 0).sum())}/{robots} held {hold_s:g} s")
+        record = run_trials(env, act, robots, steps, on_step, times)
     finally:
         planner.close()
         env.close()
     wall = time.perf_counter() - t0
     # The success rule over each robot's own window: stood, never fallen afterwards, never reset.
-    end = np.where(done > 0, done, steps)
-    t_stand, fell, ran_to_end = stand_then_fall(TrialRecord(height, upright, valid, env.step_dt), env.criteria, end)
+    done, end = held.done, held.window_end(steps)
+    t_stand, fell, ran_to_end = stand_then_fall(record, env.criteria, end)
     stood = ran_to_end & (t_stand >= 0)
     kept = np.flatnonzero(stood & ~fell & (done > 0))
     recorded = sum(len(r[0]) for r in rows)
@@ -257,7 +251,7 @@ def record_dataset(preset: Preset, robots: int, seconds: float, seed: int = 0, h
                         for p in dict.fromkeys(postures)},
         "median_first_stand_s": float(np.median(t_stand[kept] + 1) * env.step_dt) if len(kept) else None,
         "median_end_s": float(np.median(done[kept]) * env.step_dt) if len(kept) else None,
-        "wall_s": wall, "robot_steps": int(recorded), "planner_ms_per_robot_step": 1e3 * act_s / max(recorded, 1),
+        "wall_s": wall, "robot_steps": int(recorded), "planner_ms_per_robot_step": 1e3 * times.act_s / max(recorded, 1),
     }
     if not len(kept):
         raise BCError(f"no robot of {robots} passed the success rule with a {hold_s:g} s hold within {seconds:g} s "
@@ -615,6 +609,9 @@ def build_parser() -> argparse.ArgumentParser:
         command.add_argument("--batch-size", type=int, default=FitCfg.batch_size)
         command.add_argument("--lr", type=float, default=FitCfg.learning_rate)
         command.add_argument("--validation", type=float, default=FitCfg.validation, help="share of get-ups held out")
+        command.add_argument("--torch-threads", type=int, default=1,
+                             help="torch threads of the fit (default 1: a fit of these small networks beside a "
+                                  "training run was 35x slower on 2 threads than on 1)")
     return parser
 
 
@@ -622,6 +619,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         preset = get_preset(args.preset)
+        if args.command in ("fit", "dagger"):
+            if args.torch_threads < 1:
+                raise BCError(f"--torch-threads must be >= 1, got {args.torch_threads}")
+            torch.set_num_threads(args.torch_threads)
         if args.command == "record":
             if Path(args.out).suffix != ".npz":
                 raise BCError(f"--out {args.out}: the dataset is an .npz file")

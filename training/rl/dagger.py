@@ -35,7 +35,7 @@ import torch
 from fallrec.training.rl.policy import DeterministicPolicy
 from fallrec.training.rl.policy_io import TRAIN_FORMAT, CheckpointError, read_checkpoint
 from fallrec.training.rl.presets import Preset, config_diff, preset_identity, with_added_fields
-from fallrec.training.sim.trials import TrialRecord, reset_to_postures, stand_then_fall, success
+from fallrec.training.sim.trials import HeldStand, StepTimes, reset_to_postures, run_trials, stand_then_fall, success
 
 Policy = Callable[[torch.Tensor], torch.Tensor]  # obs["policy"] (N, D) -> actions (N, A)
 
@@ -128,22 +128,16 @@ def collect(env, planner, policy: Policy, postures: np.ndarray, steps: int, hold
     n, num_actions = env.num_envs, env.num_actions
     reset_to_postures(env, list(postures))
     planner.reset()
-    ids = np.arange(n)
     driven = rng.random(n) < beta
-    height, upright = np.zeros((n, steps), np.float32), np.zeros((n, steps), np.float32)
-    valid = np.zeros((n, steps), bool)
-    alive = np.ones(n, bool)
-    run = np.zeros(n, np.int64)     # control steps standing without a break
-    done = np.full(n, -1)           # the step after the one that completed the hold
+    held = HeldStand(n, hold_steps)
     rows: list[tuple[np.ndarray, int, dict[str, np.ndarray], np.ndarray]] = []
-    wall = {"label_s": 0.0, "act_s": 0.0, "clone_s": 0.0, "env_s": 0.0}
-    labels = planner_steps = 0
-    obs = env.get_observations()
-    t0 = time.perf_counter()
-    for t in range(steps):
-        active = ids[(done < 0) & alive]
-        if not len(active):
-            break
+    wall = {"label_s": 0.0, "act_s": 0.0, "clone_s": 0.0}
+    counts = {"labels": 0, "planner_steps": 0, "t": 0}
+    times = StepTimes()
+
+    def act(obs):
+        t, active = counts["t"], held.active
+        counts["t"] += 1
         actions = np.zeros((n, num_actions), np.float32)  # robots done hold the default pose
         start = time.perf_counter()
         with torch.no_grad():
@@ -154,29 +148,26 @@ def collect(env, planner, policy: Policy, postures: np.ndarray, steps: int, hold
         if t % label_every == 0:
             label = planner.label(active).astype(np.float32)
             wall["label_s"] += time.perf_counter() - start
-            labels += len(active)
+            counts["labels"] += len(active)
             rows.append((active, t, {g: obs[g].numpy()[active].copy() for g in groups}, label))
             actions[by_planner] = label[driven[active]]
         elif len(by_planner):
             actions[by_planner] = planner.act(by_planner)
             wall["act_s"] += time.perf_counter() - start
-            planner_steps += len(by_planner)
-        start = time.perf_counter()
-        obs, _, dones, _ = env.step(torch.from_numpy(actions))
-        wall["env_s"] += time.perf_counter() - start
-        alive &= ~dones.numpy()
-        s = env.snapshot
-        height[:, t], upright[:, t], valid[:, t] = s.base_height, s.uprightness, alive
-        run = np.where(env.standing() & alive, run + 1, 0)
-        done[(done < 0) & (run >= hold_steps)] = t + 1
-    end = np.where(done > 0, done, steps)
-    record = TrialRecord(height, upright, valid, env.step_dt)
+            counts["planner_steps"] += len(by_planner)
+        return torch.from_numpy(actions)
+
+    t0 = time.perf_counter()
+    record = run_trials(env, act, n, steps, lambda t, s, alive: held.update(t, env.standing(s), alive), times)
+    end = held.window_end(steps)
     t_stand, _, ran_to_end = stand_then_fall(record, env.criteria, end)
     robot = np.concatenate([r[0] for r in rows])
     step = np.concatenate([np.full(len(r[0]), r[1]) for r in rows])
     order = np.lexsort((step, robot))
+    labels = counts["labels"]
     stats = {"labels": labels, "ms_per_label": 1e3 * wall["label_s"] / max(labels, 1),
-             "planner_act_robot_steps": planner_steps, "wall_s": time.perf_counter() - t0, **wall}
+             "planner_act_robot_steps": counts["planner_steps"], "wall_s": time.perf_counter() - t0, **wall,
+             "env_s": times.env_s}
     return Rollouts({g: np.concatenate([r[2][g] for r in rows])[order] for g in groups},
                     np.concatenate([r[3] for r in rows])[order], robot[order], step[order], np.asarray(postures),
                     driven, success(record, env.criteria, end), ran_to_end, t_stand, end, stats)

@@ -205,6 +205,14 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
     "smooth": ("stage III pays -40 x the feet's squared horizontal speed (catch steps after standing), "
                "adaptive-KL learning rate",
                {"env.rewards.term_weight_overrides": {"standing_foot_speed": -40.0}, "algo.schedule": "adaptive"}),
+    # Why (issue 26): the catch steps are a split closing. The shipped policy first meets the stand criteria with
+    # its feet 42 cm apart (median; 19 cm 0.1 s later, 13 cm at 1 s: tools/catch_steps), its base already within
+    # 5 % of its target height; `smooth`'s price starts at that moment and left the split alone. Here the feet
+    # pay for every metre beyond 20 cm apart, in proportion to how far the base has risen from stage II to III:
+    # at a 42 cm split 0.05 * 500 * 0.22 = 5.5 per second, against the stability group's 9 for standing still.
+    "stance": ("the feet pay -500 per metre beyond 20 cm apart as the base rises (rising in a split), "
+               "adaptive-KL learning rate",
+               {"env.rewards.term_weight_overrides": {"stance_width": -500.0}, "algo.schedule": "adaptive"}),
 }
 
 

@@ -41,7 +41,13 @@ from fallrec.training.rl.presets import (
     with_added_fields,
 )
 from fallrec.training.rl.recipe import DEFAULT_RECIPE, Recipe, describe_recipes, load_recipe, recipe_from_dict
-from fallrec.training.rl.trainer import Distributed, Trainer, check_warm_start, default_num_threads, run_recipe
+from fallrec.training.rl.trainer import (
+    Distributed,
+    Trainer,
+    check_recipe_start,
+    default_num_threads,
+    run_recipe,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--preset", default=None,
                         help="train one preset (listed below) instead of a recipe; with --recipe: the base preset "
                              "the recipe's phases build on, instead of the recipe's own (recorded in config.json)")
-    parser.add_argument("--iterations", type=int, default=None, help="total PPO iterations of the run")
+    parser.add_argument("--iterations", type=int, default=None,
+                        help="the run's last PPO iteration (a run from a checkpoint counts on from its iteration)")
     parser.add_argument("--num-envs", type=int, default=None, help="envs per process (default: the preset's)")
     parser.add_argument("--seed", type=int, default=None, help="seed, default 0; rank r uses seed + r")
     parser.add_argument("--out", required=True,
@@ -157,10 +164,7 @@ def _recipe_run(args: argparse.Namespace) -> Recipe | None:
             recipe = recipe.with_base(preset=args.preset)
     else:
         return None
-    if args.init_from is not None:  # a new recipe run from a warm start (rl/bc.py): its first phase starts there
-        if args.resume:
-            raise ValueError("--init-from starts a new run; to continue it later pass only --resume")
-        check_warm_start(args.init_from)
+    check_recipe_start(args.init_from, args.resume)  # here too: a bad start is one line, before torch starts
     given = [flag for flag, value in (("--stage", args.stage), ("--iterations", args.iterations),
                                       ("--num-envs", args.num_envs), ("--overlap", args.overlap),
                                       ("--set", args.overrides)) if value]
@@ -215,6 +219,11 @@ def main(argv: list[str] | None = None) -> int:
         preset.save_interval = args.save_interval
     num_envs = num_envs or preset.num_envs
     iterations = args.iterations if args.iterations is not None else preset.iterations
+    try:
+        _check_iterations(args, iterations)
+    except (ValueError, CheckpointError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        return 2
     preset.algo.torch_compile = args.compile
 
     def start(device: str) -> None:
@@ -228,6 +237,23 @@ def main(argv: list[str] | None = None) -> int:
         trainer.close()
 
     return _train(args, distributed, console, start)
+
+
+def _check_iterations(args: argparse.Namespace, iterations: int) -> None:
+    """--iterations is the run's last iteration, and a run from a checkpoint counts on from its iteration: a
+    stage run `--init-from model_10000.pt --iterations 300` would train nothing and export the parent unchanged."""
+    start = None
+    if args.init_from is not None and not args.resume:
+        start = read_checkpoint(args.init_from, TRAIN_FORMAT)["iteration"]
+        if iterations <= start:
+            raise ValueError(f"--iterations {iterations} is not beyond {args.init_from}'s iteration {start}: "
+                             f"iterations count on from the parent's, so {start} + N trains N more "
+                             f"(e.g. --iterations {start + iterations})")
+    elif args.resume and (Path(args.out) / "checkpoints" / "latest.pt").is_file():
+        start = read_checkpoint(Path(args.out) / "checkpoints" / "latest.pt", TRAIN_FORMAT)["iteration"]
+        if iterations < start:
+            raise ValueError(f"--iterations {iterations} is below {args.out}'s iteration {start} (the run's last "
+                             f"iteration, not a count of more)")
 
 
 def _train(args: argparse.Namespace, distributed: Distributed, console: Console, start: Callable[[str], None]

@@ -583,6 +583,15 @@ def check_warm_start(path: str | os.PathLike) -> dict:
     return data
 
 
+def check_recipe_start(warm_start: str | os.PathLike | None, resume: bool) -> None:
+    """A recipe run starts fresh, from a warm start (check_warm_start), or resumes: never both."""
+    if warm_start is not None:
+        if resume:
+            raise ValueError("--init-from starts a new run from a warm start; to continue it later pass only "
+                             "--resume")
+        check_warm_start(warm_start)
+
+
 def run_recipe(recipe: Recipe, out: str | os.PathLike, seed: int = 0, device: str = "cpu", resume: bool = False,
                env_factory: Callable = default_env_factory, distributed: Distributed | None = None,
                console: Console | None = None, progress: bool = True, torch_compile: bool = False,
@@ -594,11 +603,8 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, seed: int = 0, device: st
     out, console = Path(out), console or Console()
     latest = out / "checkpoints" / "latest.pt"
     index, init_from, inside = 0, None, resume
-    if warm_start is not None:
-        if resume:
-            raise ValueError("a warm start begins a new run; to continue it pass only --resume")
-        check_warm_start(warm_start)
-        init_from = warm_start
+    check_recipe_start(warm_start, resume)
+    init_from = warm_start
     if resume and latest.exists():
         state = read_checkpoint(latest, TRAIN_FORMAT).get("recipe_phase")
         if state is None:

@@ -184,6 +184,19 @@ def standing_foot_speed_penalty(x: RewardInputs) -> np.ndarray:
     return np.where(x.getup_stage == 3, (x.foot_velocity ** 2).sum((1, 2)), 0.0)
 
 
+def stance_width_penalty(x: RewardInputs) -> np.ndarray:
+    """Metres by which the feet stand further apart (horizontally) than the robot's `stance_width_max`, weighted
+    by how far the base has risen from the stage-II height (0) to the stage-III height (1). Not in Table I. Why
+    (issue 26): the shipped policy meets the stand criteria in a 42 cm split and closes it in quick steps
+    afterwards; a price that starts at stage III (`standing_foot_speed`) comes once the split is there, so this
+    one rises with the base: lying and sitting splits stay free, rising in one does not. Weight 0 by default (the
+    paper's reward); the `stance` stage switches it on."""
+    d = np.linalg.norm(x.s.left_foot_pos[:, :2] - x.s.right_foot_pos[:, :2], axis=1)
+    lo, hi = x.robot.stage2_base_height, x.robot.stage3_base_height
+    risen = np.clip((x.s.base_height - lo) / (hi - lo), 0.0, 1.0)
+    return np.clip(d - x.robot.stance_width_max, 0.0, None) * risen
+
+
 def base_velocity_limit_penalty(x: RewardInputs) -> np.ndarray:
     # The curriculum's "base velocity limit"; not a row of Table I, weighted like the joint-velocity limit.
     return np.clip(np.linalg.norm(x.s.base_linvel, axis=1) - x.base_velocity_limit, 0, None)
@@ -224,6 +237,7 @@ REWARD_TERMS: tuple[RewardTerm, ...] = (
     RewardTerm("joint_velocity_limits", "regularization", -1.0, joint_velocity_limit_penalty),
     RewardTerm("base_velocity_limits", "regularization", -1.0, base_velocity_limit_penalty),
     RewardTerm("standing_foot_speed", "regularization", 0.0, standing_foot_speed_penalty),
+    RewardTerm("stance_width", "regularization", 0.0, stance_width_penalty),
 )
 
 # Get-up stages in which each group is active (Section IV-B).

@@ -57,6 +57,7 @@ class RobotDescription:
     knee_deviation_max: float
     knee_deviation_min: float
     ankle_parallel_var: float
+    stance_width_max: float
 
     @property
     def num_joints(self) -> int:

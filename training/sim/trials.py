@@ -3,6 +3,7 @@
     StandCriteria (from the robot description)  standing / fallen of a base height and uprightness
     success(record, crit)                        stood, never fallen afterwards, ran to the end (not unstable)
     reset_to_postures + run_trials              robots to their start postures, then controller -> env.step
+    HeldStand                                    run_trials' early end once every robot has held a stand
 
 Evaluation (training/eval/rollout.py), the planner bench (training/planner/bench.py), the viewer's stress test
 (app/stress.py) and the README picture tool (tools/getup_sequence.py) run and judge their trials with these, on
@@ -114,7 +115,8 @@ def run_trials(env, act: Callable, n: int, steps: int, on_step: Callable | None 
     """`steps` control steps of the env from its current state: actions = act(observations), then env.step.
     The first n robots are the trials (the rest, spares, are stepped and ignored). A robot the env ends (on a
     trial env only an unstable one: no timeouts, no fall cut) has left its trial from that step on.
-    on_step(t, snapshot, alive) runs after every step."""
+    on_step(t, snapshot, alive) runs after every step; if it returns True the trials end there (the record's
+    later steps stay invalid)."""
     height, upright = np.zeros((n, steps), np.float32), np.zeros((n, steps), np.float32)
     valid = np.zeros((n, steps), bool)
     alive = np.ones(n, bool)
@@ -133,6 +135,33 @@ def run_trials(env, act: Callable, n: int, steps: int, on_step: Callable | None 
         s = env.snapshot
         valid[:, t] = alive
         height[:, t], upright[:, t] = s.base_height[:n], s.uprightness[:n]
-        if on_step is not None:
-            on_step(t, s, alive)
+        if on_step is not None and on_step(t, s, alive):
+            break
     return TrialRecord(height, upright, valid, env.step_dt)
+
+
+class HeldStand:
+    """Which of n robots have stood `hold` control steps without a break: the end of a recorded get-up
+    (rl/bc.py's planner recordings, rl/dagger.py's rounds). `done[i]` is the step after the one that completed
+    robot i's hold, -1 before; `update` as run_trials' on_step says whether every robot is done or out."""
+
+    def __init__(self, n: int, hold: int):
+        self.hold = hold
+        self.run = np.zeros(n, np.int64)     # control steps standing without a break
+        self.done = np.full(n, -1)
+        self.alive = np.ones(n, bool)        # not ended by the env (unstable physics) so far
+
+    @property
+    def active(self) -> np.ndarray:
+        """Indices of the robots still getting up: not done, not out."""
+        return np.flatnonzero((self.done < 0) & self.alive)
+
+    def update(self, t: int, standing: np.ndarray, alive: np.ndarray) -> bool:
+        self.alive = alive.copy()
+        self.run = np.where(standing & alive, self.run + 1, 0)
+        self.done[(self.done < 0) & (self.run >= self.hold)] = t + 1
+        return not len(self.active)
+
+    def window_end(self, steps: int) -> np.ndarray:
+        """Each robot's window for the success rule: its hold's end, or all `steps`."""
+        return np.where(self.done > 0, self.done, steps)
