@@ -46,3 +46,14 @@ def test_rise_reports_the_split_at_the_first_stand_and_the_travel_after_the_rise
     assert out["height"][0] == pytest.approx(0.30) and out["t_top"][0] == pytest.approx(0.2)
     assert out["feet_rise"][0] == pytest.approx(20.0) and out["feet_after"][0] == pytest.approx(10.0)
     assert out["base_rise"][0] == pytest.approx(0.0) and out["base_after"][0] == pytest.approx(5.0)
+
+
+def test_highest_reads_a_stuck_trials_top_and_its_split_there():
+    from tools.catch_steps import highest
+
+    height = np.array([[0.1, 0.25, 0.2, 0.9], [0.1, 0.3, 0.2, 0.2]])
+    valid = np.array([[True, True, True, False], [True] * 4])          # trial 0's last step is not its own
+    feet = np.zeros((2, 4, 2, 2))
+    feet[:, 1, 0, 0] = 0.3                                              # 30 cm apart at step 1
+    out = highest(height, feet, np.array([-1, 2]), valid)              # trial 1 stood: left out
+    assert out["height"].tolist() == [0.25] and out["width"].tolist() == [0.3]

@@ -28,6 +28,7 @@ WINDOWS = (("rise: 1 s before", -1.0, 0.0), ("0-0.5 s after", 0.0, 0.5), ("0.5-2
            ("2 s after to the end", 2.0, np.inf))
 WIDTH_LAGS = (0.0, 0.1, 0.5, 2.0)  # s after the first stand at which the feet's distance is reported
 RISE_TOP = 0.95  # the rise ends when the base first reaches this fraction of its target height
+STUCK_GRIP = 0.5  # friction at and above which a stuck rise is reported apart
 
 
 def foot_speed(feet_xy: np.ndarray, dt: float) -> np.ndarray:
@@ -87,6 +88,16 @@ def rise(base_height: np.ndarray, base_xy: np.ndarray, feet_xy: np.ndarray, t_st
     return {k: np.asarray(v, float) for k, v in out.items()}
 
 
+def highest(base_height: np.ndarray, feet_xy: np.ndarray, t_stand: np.ndarray, valid: np.ndarray) -> dict:
+    """Per trial that never stood: its highest base and the horizontal distance between the feet at that step
+    (does a stuck rise stall in a split?)."""
+    never = np.flatnonzero(t_stand < 0)
+    h = np.where(valid, base_height, -np.inf)[never]
+    at = h.argmax(1)
+    width = np.linalg.norm(feet_xy[never, at, 0] - feet_xy[never, at, 1], axis=-1)
+    return {"height": h[np.arange(len(never)), at], "width": width}
+
+
 def profile(speed: np.ndarray, t: np.ndarray, dt: float, lo: float = -1.5, hi: float = 4.0):
     """Median and 90th percentile over trials of the summed foot speed at each time since the first stand."""
     grid = np.arange(round(lo / dt), round(hi / dt) + 1) * dt
@@ -105,10 +116,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", nargs="+", default=["assets/policy/policy.pt"])
     p.add_argument("--trials", type=int, default=40)
     p.add_argument("--seed", type=int, default=11)
+    p.add_argument("--slope-deg", type=float, default=None, help="ground slope (random uphill direction); "
+                   "default flat")
     p.add_argument("--out", type=Path, default=None, help="plotly page of the foot-speed profiles")
     args = p.parse_args(argv)
     cfg = EvalCfg(trials=args.trials, postures=("supine", "prone", "left", "right"), seed=args.seed,
-                  batch_size=args.trials)
+                  batch_size=args.trials,
+                  slope_deg=None if args.slope_deg is None else (args.slope_deg, args.slope_deg))
     curves = []
     for controller in load_controllers(args.checkpoint):
         [batch] = trial_batches(controller, cfg)   # one batch: fallrec-eval's first, so the same trials
@@ -116,6 +130,15 @@ def main(argv: list[str] | None = None) -> int:
         t_stand = first_true(crit.standing(traj.base_height, traj.uprightness) & traj.valid)
         a = analyse(traj.feet_xy, t_stand, traj.valid, traj.dt)
         print(f"\n{controller.name}: {len(a['steps'])} of {args.trials} trials stood")
+        stuck = highest(traj.base_height, traj.feet_xy, t_stand, traj.valid)
+        if len(stuck["height"]):
+            grip = batch.conditions["friction"][t_stand < 0] >= STUCK_GRIP
+            for name, pick in (("all", np.ones_like(grip)), (f"friction >= {STUCK_GRIP}", grip),
+                               (f"friction < {STUCK_GRIP}", ~grip)):
+                if pick.any():
+                    print(f"  never stood ({name}: {pick.sum()}): highest base median "
+                          f"{np.median(stuck['height'][pick]) * 100:.1f} cm, feet apart there median "
+                          f"{np.median(stuck['width'][pick]) * 100:.1f} cm")
         for name, v in a["travel_cm"].items():
             print(f"  feet travel {name:>22}: median {np.median(v):6.1f} cm, p90 {np.percentile(v, 90):6.1f} cm")
         print(f"  steps after standing (a foot > {STEP_SPEED} m/s): median {np.median(a['steps']):.0f}, "
