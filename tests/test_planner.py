@@ -3,6 +3,8 @@ candidates, rollout fidelity against the env, and (slow) standing up from the fo
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -119,6 +121,17 @@ def test_a_stand_that_still_moves_costs_less_than_a_still_squat(env):
     assert total[stand] < total[squat], total
     unpriced = StandingCost(robot, CostWeights(not_standing=(0.0, 0.0)))(features)  # seen on the way up: 0.3-0.5
     assert unpriced[stand] > unpriced[squat], unpriced                              # m/s, 2-5 rad/s for seconds
+
+
+def test_the_stance_width_term_prices_a_split_as_the_base_rises(env):
+    from fallrec.training.planner.cost import TERMS
+
+    robot = env.robot
+    h = np.array([[robot.stage2_base_height, robot.stage3_base_height, robot.stage3_base_height]])
+    f = SimpleNamespace(feet_apart=np.array([[0.42, 0.42, 0.12]]), base_height=h)
+    excess = 0.42 - robot.stance_width_max
+    np.testing.assert_allclose(TERMS["stance_width"](f, robot, None), [[0.0, excess, 0.0]])
+    assert CostWeights().stance_width == (0.0, 0.0)   # off unless asked for
 
 
 def test_sampling_improves_a_joint_target_objective(env):
@@ -283,17 +296,21 @@ def test_fallrec_eval_planner_set_changes_the_planners_config(tmp_path, capsys):
     out, changed = tmp_path / "base.json", tmp_path / "changed.json"
     main(["--checkpoint", "planner", *base, "--json", str(out)])
     main(["--checkpoint", "planner", *base, "--planner-set", "hold_candidates=20", "--planner-set",
-          "noise_scales=0.5,1", "--paired-with", str(out), "--json", str(changed)])  # same trials: it pairs
+          "noise_scales=0.5,1", "--planner-set", "cost.stance_width=20,10", "--paired-with", str(out),
+          "--json", str(changed)])  # same trials: it pairs
     row = json.loads(changed.read_text())["checkpoints"][0]
-    assert row["name"] == "planner[hold_candidates=20, noise_scales=(0.5, 1.0)]"
+    assert row["name"] == "planner[hold_candidates=20, noise_scales=(0.5, 1.0), cost.stance_width=(20.0, 10.0)]"
     cfg = row["compute"]["planner_cfg"]
     assert cfg["hold_candidates"] == 20 and cfg["noise_scales"] == [0.5, 1.0]
+    assert cfg["cost"]["stance_width"] == [20.0, 10.0] and cfg["cost"]["capture_point"] == [2.0, 4.0]
     assert cfg["num_candidates"] == PlannerCfg().num_candidates
     capsys.readouterr()
     for args, message in ((["--planner-set", "hold_candidates=0"], "hold_candidates must be >= 1"),
                           (["--planner-set", "hold_candidates=2.5"], "takes a whole number"),
                           (["--planner-set", "seed=3"], "FIELD one of"),
-                          (["--planner-set", "hold_replan_interval_s=0.03"], "whole number of control steps")):
+                          (["--planner-set", "hold_replan_interval_s=0.03"], "whole number of control steps"),
+                          (["--planner-set", "cost.stance_width=-1,0"], "weights >= 0"),
+                          (["--planner-set", "cost.bogus=1,1"], "FIELD one of")):
         with pytest.raises(SystemExit):
             main(["--checkpoint", "planner", *base, *args])
         assert message in capsys.readouterr().err

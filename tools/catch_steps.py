@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from fallrec.training.eval.config import EvalCfg
+from fallrec.training.eval.evaluate import planner_overrides
 from fallrec.training.eval.report import write_figure
 from fallrec.training.eval.rollout import load_controllers, trial_batches
 from fallrec.training.sim.trials import first_true
@@ -118,11 +119,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=11)
     p.add_argument("--slope-deg", type=float, default=None, help="ground slope (random uphill direction); "
                    "default flat")
+    p.add_argument("--episode-s", type=float, default=None, help="trial length (default fallrec-eval's 10 s)")
+    p.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="as fallrec-eval's: change the planner's config, e.g. cost.stance_width=20,20")
     p.add_argument("--out", type=Path, default=None, help="plotly page of the foot-speed profiles")
     args = p.parse_args(argv)
     cfg = EvalCfg(trials=args.trials, postures=("supine", "prone", "left", "right"), seed=args.seed,
                   batch_size=args.trials,
-                  slope_deg=None if args.slope_deg is None else (args.slope_deg, args.slope_deg))
+                  slope_deg=None if args.slope_deg is None else (args.slope_deg, args.slope_deg),
+                  episode_s=args.episode_s, planner=planner_overrides(args.planner_set, "planner" in args.checkpoint))
     curves = []
     for controller in load_controllers(args.checkpoint):
         [batch] = trial_batches(controller, cfg)   # one batch: fallrec-eval's first, so the same trials

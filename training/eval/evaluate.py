@@ -118,13 +118,16 @@ def planner_overrides(settings: list[str], planner_runs: bool) -> dict[str, Any]
     defaults = PlannerCfg()
     names = [f.name for f in fields(PlannerCfg) if isinstance(getattr(defaults, f.name), (int, float, tuple))
              and f.name != "seed"]  # the seed is the evaluation's
+    names += [f"cost.{f.name}" for f in fields(defaults.cost)]  # the cost's weights (planner/cost.py)
     out: dict[str, Any] = {}
     for item in settings:
         name, sep, text = item.partition("=")
         name = name.strip()
         if not sep or name not in names:
             raise EvalError(f"--planner-set: expected FIELD=VALUE with FIELD one of {', '.join(names)}; got {item!r}")
-        current = getattr(defaults, name)
+        owner, field_name = (defaults.cost, name.removeprefix("cost.")) if name.startswith("cost.") \
+            else (defaults, name)
+        current = getattr(owner, field_name)
         try:
             value: Any = tuple(float(v) for v in text.split(",")) if isinstance(current, tuple) \
                 else type(current)(text)  # int("0.5") is an error, as it should be
@@ -133,7 +136,9 @@ def planner_overrides(settings: list[str], planner_runs: bool) -> dict[str, Any]
             raise EvalError(f"--planner-set: {name} takes {kind}, got {text!r}") from None
         out[name] = value
     try:
-        PlannerCfg(**out).validate()
+        cfg = PlannerCfg.with_overrides(out)
+        cfg.validate()
+        cfg.cost.validate()
     except ValueError as err:
         raise EvalError(f"--planner-set: {err}") from None
     return out

@@ -42,7 +42,7 @@ class Controller:
             from fallrec.training.planner import PlannerCfg, PredictiveSampler
 
             try:
-                self.planner = PredictiveSampler(env, PlannerCfg(seed=seed, **(planner_overrides or {})))
+                self.planner = PredictiveSampler(env, PlannerCfg.with_overrides(planner_overrides or {}, seed))
             except ValueError as err:  # a knob that does not fit this env's control rate
                 if not planner_overrides:
                     raise

@@ -38,6 +38,7 @@ class HorizonFeatures:
     capture_over_feet: np.ndarray
     feet_height: np.ndarray       # (B, T, 2) above the robot's ground
     targets: np.ndarray           # (B, T, J) joint targets the candidate applied
+    feet_apart: np.ndarray | None = None  # (B, T) distance between the feet along the ground, m
 
     @classmethod
     def from_sensors(cls, sensors: np.ndarray, layout: SensorLayout, normal: np.ndarray,
@@ -63,7 +64,7 @@ class HorizonFeatures:
             base_linvel=sensors[..., layout.base_linvel], gyro=sensors[..., layout.gyro],
             capture_over_feet=np.linalg.norm(capture, axis=-1),
             feet_height=np.stack([height(lf), height(rf)], -1),
-            targets=targets)
+            targets=targets, feet_apart=np.linalg.norm(horizontal(lf - rf), axis=-1))
 
 
 def smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -100,6 +101,10 @@ class CostWeights:
     # 1 - blend: a flat price on not standing. The holding terms above are paid only near standing, so a stand
     # that still moves can cost as much as a deep squat (~0.7 each); this keeps standing the cheaper side.
     not_standing: Pair = (1.0, 1.0)
+    # Off by default: metres of feet apart beyond the robot's stance_width_max, as the base rises from the
+    # stage-II to the stage-III height (the env's `stance_width` term). Asks whether a get-up without the split
+    # the trained policy rises in exists (issue 26): `--planner-set cost.stance_width=20,20`.
+    stance_width: Pair = (0.0, 0.0)          # per m
     # The blend ramps from 0 to 1 between these base heights (m) and uprightness values, both smoothsteps.
     # Its top ends at env.standing()'s thresholds (0.28 m, 0.9), so a robot counted as standing is held.
     blend_height: Pair = (0.22, 0.28)
@@ -140,6 +145,8 @@ TERMS: dict[str, Term] = {
     "default_pose": lambda f, r, b: ((f.q - r.default_pose) ** 2).mean(-1),
     "default_targets": lambda f, r, b: ((f.targets - r.default_pose) ** 2).mean(-1),
     "not_standing": lambda f, r, b: 1.0 - b,
+    "stance_width": lambda f, r, b: np.maximum(f.feet_apart - r.stance_width_max, 0.0) * np.clip(
+        (f.base_height - r.stage2_base_height) / (r.stage3_base_height - r.stage2_base_height), 0.0, 1.0),
 }
 
 

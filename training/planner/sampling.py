@@ -13,7 +13,7 @@ So with randomization off the first control steps of the winning rollout are wha
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -50,6 +50,13 @@ class PlannerCfg:
     label_iterations: int = 2         # planning iterations per teacher label (label())
     seed: int = 0
     cost: CostWeights = field(default_factory=CostWeights)
+
+    @classmethod
+    def with_overrides(cls, overrides: dict, seed: int = 0) -> PlannerCfg:
+        """A config from field -> value pairs; "cost.NAME" sets a CostWeights field (fallrec-eval --planner-set)."""
+        top = {k: v for k, v in overrides.items() if not k.startswith("cost.")}
+        cost = {k.removeprefix("cost."): v for k, v in overrides.items() if k.startswith("cost.")}
+        return cls(seed=seed, **top, cost=replace(CostWeights(), **cost))
 
     @property
     def num_knots(self) -> int:
