@@ -213,6 +213,35 @@ def test_a_recipe_runs_its_phases_from_the_checkpoint(warm_start, tmp_path):
         _recipe_run(parse(["--resume", "--init-from", str(warm_start), "--out", str(run)]))
 
 
+def test_a_recipe_with_a_warm_start_records_and_clones_first_and_a_resume_reuses_them(tmp_path, monkeypatch):
+    recipe = recipe_from_dict({"preset": "cpu", "set": dict(SIZES),
+                               "warm_start": {"robots": 12, "seconds": 1.0, "epochs": 2},
+                               "phases": [{"name": "learn", "num_envs": 8, "iterations": 2}]}, "small")
+    recorded = []
+
+    def record(preset, robots, seconds, seed, hold_s, log=None):  # the planner's get-ups: synthetic here
+        recorded.append((preset.name, robots, seconds, seed, hold_s))
+        return synthetic_dataset(preset, getups=robots)
+
+    monkeypatch.setattr(bc, "record_dataset", record)
+    run = tmp_path / "run"
+    quiet = {"env_factory": fake_env_factory, "console": Console(quiet=True), "progress": False}
+    run_recipe(recipe, run, seed=3, **quiet)
+    assert recorded == [("small:learn", 12, 1.0, 3, 1.0)]
+    clone = read_checkpoint(run / "warm_start" / "bc.pt", TRAIN_FORMAT)
+    assert clone["iteration"] == 0 and clone["warm_start"]["fit"]["epochs"] == 2
+    assert clone["warm_start"]["dataset"] == str(run / "warm_start" / "getups.npz")
+    latest = read_checkpoint(run / "checkpoints" / "latest.pt", TRAIN_FORMAT)
+    assert latest["iteration"] == 2 and latest["warm_start"] == clone["warm_start"]
+    # Killed after the clone, before the first checkpoint: --resume starts phase 1 from the clone, recording nothing.
+    (run / "checkpoints" / "latest.pt").unlink()
+    for old in (run / "checkpoints").glob("model_*.pt"):
+        old.unlink()
+    run_recipe(recipe, run, seed=3, resume=True, **quiet)
+    assert len(recorded) == 1
+    assert read_checkpoint(run / "checkpoints" / "latest.pt", TRAIN_FORMAT)["warm_start"] == clone["warm_start"]
+
+
 # --------------------------------------------------------------------------------------------- bad inputs
 
 

@@ -94,10 +94,24 @@ def test_default_recipe_phases_carry_the_lineage_settings():
     ({"phases": [{"name": "a", "iterations": 3},
                  {"name": "b", "iterations": 3, "set": {"policy.num_experts": 4}}]}, "networks differ"),
     ({"preset": "nope", "phases": [{"name": "a", "iterations": 3}]}, "unknown preset"),
+    ({"warm_start": {"robots": 8}, "phases": [{"name": "a", "iterations": 3}]}, "takes robots and seconds"),
+    ({"warm_start": {"robots": 0, "seconds": 2.0}, "phases": [{"name": "a", "iterations": 3}]}, "robots >= 1"),
 ])
 def test_bad_recipes_are_refused_before_training(bad, message):
     with pytest.raises(RecipeError, match=message):
         recipe_from_dict(bad, "bad")
+
+
+def test_the_bc_recipe_is_the_default_one_with_a_warm_start(tmp_path):
+    default, bc = load_recipe("default"), load_recipe("bc")
+    assert bc.phases == default.phases and bc.set == default.set and bc.preset == default.preset
+    assert default.warm_start is None and bc.warm_start.robots == 192 and bc.warm_start.seconds == 6.0
+    assert bc.description != default.description
+    assert recipe_from_dict(json.loads(json.dumps(bc.to_dict())), "bc") == bc  # as config.json stores it
+    loop = tmp_path / "loop.toml"
+    loop.write_text('extends = "nope"\n')
+    with pytest.raises(RecipeError, match="extends unknown recipe 'nope'"):
+        load_recipe(str(loop))
 
 
 def test_unknown_recipe_and_bad_toml_name_the_problem(tmp_path):

@@ -11,6 +11,10 @@ normalizers, curricula and random streams, in one run directory, with iterations
     max_samples = 50_000_000           # a sample budget (optional): the run ends once another iteration would
                                        # pass it, in whichever phase it is (PhaseProgress.budget_spent)
 
+    [warm_start]                       # optional: clone the planner before phase 1 (WarmStart, rl/bc.py)
+    robots = 192
+    seconds = 6.0
+
     [[phases]]
     name = "learn"
     num_envs = 512
@@ -19,7 +23,8 @@ normalizers, curricula and random streams, in one run directory, with iterations
     set = { "algo.overlap_collection" = true }   # then the phase's own fields
     end_when = { unassisted_success = 0.5, hold_iterations = 20, min_iterations = 500 }
 
-The whole recipe is copied into the run's config.json, so a resumed run follows the recipe it started with even if
+`extends = "default"` starts from another recipe's fields and replaces those the file sets. The whole recipe is
+copied into the run's config.json, so a resumed run follows the recipe it started with even if
 the file changed; every checkpoint holds the phase it was in (PhaseProgress). `with_base` runs a recipe's phases on
 another base preset (`fallrec-train --recipe R --preset P`, Table III's rows in table3.py); the phases' presets are
 then named `<recipe>:<phase>@<base>`, so that a row's checkpoints and policy say which base they trained on.
@@ -65,6 +70,18 @@ class Phase:
 
 
 @dataclass(frozen=True)
+class WarmStart:
+    """Before phase 1 of a new run: the privileged planner's get-ups recorded in phase 1's training env and
+    cloned into its actor (rl/bc.py `record` and `fit`, the run's seed), kept in <out>/warm_start/; phase 1
+    starts from the clone. A run killed in between reuses what is there on --resume."""
+
+    robots: int
+    seconds: float
+    hold_s: float = 1.0
+    epochs: int = 30
+
+
+@dataclass(frozen=True)
 class Recipe:
     name: str
     preset: str
@@ -73,6 +90,7 @@ class Recipe:
     set: dict[str, Any] = field(default_factory=dict)  # applied to every phase, before its stages
     max_samples: int | None = None     # sample budget: the run ends before an iteration that would pass it
     rebased: bool = False              # `preset` is not the recipe file's (with_base): names carry it
+    warm_start: WarmStart | None = None  # a behaviour-cloning start before phase 1 (optional)
 
     def phase_preset(self, index: int) -> Preset:
         """The settings phase `index` trains under: the base preset, the recipe's `set` fields, the phase's stages in
@@ -171,15 +189,28 @@ def _phase_from_dict(data: dict[str, Any], where: str) -> Phase:
     return phase
 
 
+def _warm_start_from_dict(data: dict[str, Any] | None, where: str) -> WarmStart | None:
+    if data is None:
+        return None
+    known = {f.name for f in dataclasses.fields(WarmStart)}
+    if not isinstance(data, dict) or set(data) - known or not {"robots", "seconds"} <= set(data):
+        raise RecipeError(f"{where}: takes robots and seconds (required), hold_s and epochs; got {data!r}")
+    ws = WarmStart(**data)
+    if not (isinstance(ws.robots, int) and ws.robots >= 1 and ws.seconds > 0 and ws.hold_s >= 0
+            and isinstance(ws.epochs, int) and ws.epochs >= 1):
+        raise RecipeError(f"{where}: needs robots >= 1, seconds > 0, hold_s >= 0, epochs >= 1; got {ws}")
+    return ws
+
+
 def recipe_from_dict(data: dict[str, Any], name: str) -> Recipe:
     """A recipe from its TOML (or config.json) form; every phase's settings are built once here, so a bad
     stage, preset or field is reported before any training."""
     data = dict(data)
     data.pop("name", None)
-    unknown = set(data) - {"description", "preset", "set", "phases", "max_samples", "rebased"}
+    unknown = set(data) - {"description", "preset", "set", "phases", "max_samples", "rebased", "warm_start"}
     if unknown:
         raise RecipeError(f"recipe {name!r}: unknown field(s) {sorted(unknown)}; known: description, preset, set, "
-                          "phases, max_samples")
+                          "phases, max_samples, warm_start")
     budget = data.get("max_samples")
     if budget is not None and (not isinstance(budget, int) or isinstance(budget, bool) or budget < 1):
         raise RecipeError(f"recipe {name!r}: max_samples must be a positive integer, got {budget!r}")
@@ -193,7 +224,8 @@ def recipe_from_dict(data: dict[str, Any], name: str) -> Recipe:
     common = {str(k): _tuples(v) for k, v in dict(data.get("set", {})).items()}
     recipe = Recipe(name=name, preset=data.get("preset", "cpu"), phases=phases,
                     description=data.get("description", ""), set=common, max_samples=budget,
-                    rebased=bool(data.get("rebased", False)))
+                    rebased=bool(data.get("rebased", False)),
+                    warm_start=_warm_start_from_dict(data.get("warm_start"), f"recipe {name!r}, warm_start"))
     first = None
     for i in range(len(phases)):
         try:
@@ -231,11 +263,25 @@ def load_recipe(name_or_path: str) -> Recipe:
                               "(or a path to a .toml file)")
     elif not path.is_file():
         raise RecipeError(f"{path}: no such recipe file")
+    return recipe_from_dict(_read_toml(path), path.stem)
+
+
+def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A recipe file's fields; `extends = "NAME"` takes another recipe's (in RECIPE_DIR) and replaces the
+    top-level fields this file sets (its phases, if it has [[phases]], replace all of them)."""
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:
         raise RecipeError(f"{path}: not valid TOML: {err}") from err
-    return recipe_from_dict(data, path.stem)
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    parent_path = RECIPE_DIR / f"{parent}.toml"
+    if not parent_path.is_file():
+        raise RecipeError(f"{path}: extends unknown recipe {parent!r}; recipes: {', '.join(recipe_names())}")
+    if parent_path.resolve() in seen:
+        raise RecipeError(f"{path}: extends {parent!r}, which extends it back")
+    return {**_read_toml(parent_path, (*seen, path.resolve())), **data}
 
 
 def describe_recipes() -> str:

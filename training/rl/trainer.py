@@ -592,6 +592,34 @@ def check_recipe_start(warm_start: str | os.PathLike | None, resume: bool) -> No
         check_warm_start(warm_start)
 
 
+def recipe_warm_start(recipe: Recipe, out: Path, seed: int, env_factory: Callable = default_env_factory,
+                      distributed: Distributed | None = None, console: Console | None = None) -> Path:
+    """The recipe's warm start (Recipe.warm_start) of a new run: <out>/warm_start/getups.npz recorded by the
+    planner in phase 1's training env, then bc.pt cloned from it; each is reused if a killed run left it."""
+    from fallrec.training.rl import bc  # the planner and the recording env load only for recipes that clone
+
+    ws, console = recipe.warm_start, console or Console()
+    folder = out / "warm_start"
+    data_path, ckpt = folder / "getups.npz", folder / "bc.pt"
+    if ckpt.is_file():
+        check_warm_start(ckpt)
+        return ckpt
+    if distributed is not None and distributed.enabled:
+        raise ValueError(f"recipe {recipe.name!r} clones the planner before phase 1, in one process: run "
+                         f"`fallrec-train --recipe {recipe.name} --out {out}` without torchrun until it trains, "
+                         "then --resume under torchrun")
+    preset = recipe.phase_preset(0)
+    folder.mkdir(parents=True, exist_ok=True)
+    if not data_path.is_file():
+        console.print(f"recipe {recipe.name}: warm start, {ws.robots} planner get-ups of at most {ws.seconds:g} s "
+                      f"-> {data_path}")
+        bc.record_dataset(preset, ws.robots, ws.seconds, seed, ws.hold_s, log=console.print).save(data_path)
+    console.print(f"recipe {recipe.name}: warm start, cloning {data_path} into phase 1's actor -> {ckpt}")
+    bc.fit_to_checkpoint(data_path, preset, ckpt, bc.FitCfg(epochs=ws.epochs, seed=seed), env_factory,
+                         log=console.print)  # both files are written whole or not at all (tmp + rename)
+    return ckpt
+
+
 def run_recipe(recipe: Recipe, out: str | os.PathLike, seed: int = 0, device: str = "cpu", resume: bool = False,
                env_factory: Callable = default_env_factory, distributed: Distributed | None = None,
                console: Console | None = None, progress: bool = True, torch_compile: bool = False,
@@ -605,6 +633,8 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, seed: int = 0, device: st
     index, init_from, inside = 0, None, resume
     check_recipe_start(warm_start, resume)
     init_from = warm_start
+    if warm_start is None and recipe.warm_start is not None and not (resume and latest.exists()):
+        init_from = recipe_warm_start(recipe, out, seed, env_factory, distributed, console)
     if resume and latest.exists():
         state = read_checkpoint(latest, TRAIN_FORMAT).get("recipe_phase")
         if state is None:
