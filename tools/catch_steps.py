@@ -32,6 +32,11 @@ RISE_TOP = 0.95  # the rise ends when the base first reaches this fraction of it
 STUCK_GRIP = 0.5  # friction at and above which a stuck rise is reported apart
 
 
+def feet_apart(feet_xy: np.ndarray) -> np.ndarray:
+    """(N, T) horizontal distance between the left and the right foot, m."""
+    return np.linalg.norm(feet_xy[:, :, 0] - feet_xy[:, :, 1], axis=-1)
+
+
 def foot_speed(feet_xy: np.ndarray, dt: float) -> np.ndarray:
     """(N, T, 2) horizontal speed of each foot (m/s) over each control step; the first step is 0."""
     v = np.linalg.norm(np.diff(feet_xy, axis=1), axis=-1) / dt
@@ -63,8 +68,8 @@ def rise(base_height: np.ndarray, base_xy: np.ndarray, feet_xy: np.ndarray, t_st
     """Per trial that stood: the base at the first stand (height, horizontal speed over the next 0.1 s), the time
     from the first stand until the base first reaches `top` (the end of the rise), the feet's and the base's
     horizontal travel (cm) from the first stand to that moment and from it to 2 s after the first stand, and the
-    horizontal distance between the feet at WIDTH_LAGS after the first stand.
-    Tests the reading that the catch steps are the end of a lunge: the base still rising and moving sideways."""
+    horizontal distance between the feet at WIDTH_LAGS after the first stand: is the robot still rising, lunging
+    (the base moving) or closing a split (the feet moving) when it first counts as standing?"""
     stood = np.flatnonzero(t_stand >= 0)
     steps_01, steps_2 = max(1, round(0.1 / dt)), round(2.0 / dt)
     feet_speed = foot_speed(feet_xy, dt).sum(-1) * valid
@@ -72,7 +77,7 @@ def rise(base_height: np.ndarray, base_xy: np.ndarray, feet_xy: np.ndarray, t_st
     base_speed = np.concatenate([np.zeros_like(base_speed[:, :1]), base_speed], axis=1) * valid
     out = {k: [] for k in ("height", "base_speed", "t_top", "feet_rise", "feet_after", "base_rise", "base_after",
                            *(f"width_{lag}" for lag in WIDTH_LAGS))}
-    width = np.linalg.norm(feet_xy[:, :, 0] - feet_xy[:, :, 1], axis=-1)
+    width = feet_apart(feet_xy)
     for i in stood:
         t0 = t_stand[i]
         end = min(t0 + steps_2, base_height.shape[1])
@@ -95,8 +100,7 @@ def highest(base_height: np.ndarray, feet_xy: np.ndarray, t_stand: np.ndarray, v
     never = np.flatnonzero(t_stand < 0)
     h = np.where(valid, base_height, -np.inf)[never]
     at = h.argmax(1)
-    width = np.linalg.norm(feet_xy[never, at, 0] - feet_xy[never, at, 1], axis=-1)
-    return {"height": h[np.arange(len(never)), at], "width": width}
+    return {"height": h[np.arange(len(never)), at], "width": feet_apart(feet_xy)[never, at]}
 
 
 def profile(speed: np.ndarray, t: np.ndarray, dt: float, lo: float = -1.5, hi: float = 4.0):

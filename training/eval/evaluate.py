@@ -136,9 +136,7 @@ def planner_overrides(settings: list[str], planner_runs: bool) -> dict[str, Any]
             raise EvalError(f"--planner-set: {name} takes {kind}, got {text!r}") from None
         out[name] = value
     try:
-        cfg = PlannerCfg.with_overrides(out)
-        cfg.validate()
-        cfg.cost.validate()
+        PlannerCfg.with_overrides(out).validate()  # the cost's weights too
     except ValueError as err:
         raise EvalError(f"--planner-set: {err}") from None
     return out

@@ -17,6 +17,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from fallrec.training.sim.rewards import rising_split
 from fallrec.training.sim.robot import RobotDescription
 from fallrec.training.sim.snapshot import SensorLayout, projected_gravity
 
@@ -145,8 +146,7 @@ TERMS: dict[str, Term] = {
     "default_pose": lambda f, r, b: ((f.q - r.default_pose) ** 2).mean(-1),
     "default_targets": lambda f, r, b: ((f.targets - r.default_pose) ** 2).mean(-1),
     "not_standing": lambda f, r, b: 1.0 - b,
-    "stance_width": lambda f, r, b: np.maximum(f.feet_apart - r.stance_width_max, 0.0) * np.clip(
-        (f.base_height - r.stage2_base_height) / (r.stage3_base_height - r.stage2_base_height), 0.0, 1.0),
+    "stance_width": lambda f, r, b: rising_split(f.feet_apart, f.base_height, r),
 }
 
 

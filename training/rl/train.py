@@ -242,7 +242,6 @@ def main(argv: list[str] | None = None) -> int:
 def _check_iterations(args: argparse.Namespace, iterations: int) -> None:
     """--iterations is the run's last iteration, and a run from a checkpoint counts on from its iteration: a
     stage run `--init-from model_10000.pt --iterations 300` would train nothing and export the parent unchanged."""
-    start = None
     if args.init_from is not None and not args.resume:
         start = read_checkpoint(args.init_from, TRAIN_FORMAT)["iteration"]
         if iterations <= start:

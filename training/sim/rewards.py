@@ -192,9 +192,16 @@ def stance_width_penalty(x: RewardInputs) -> np.ndarray:
     one rises with the base: lying and sitting splits stay free, rising in one does not. Weight 0 by default (the
     paper's reward); the `stance` stage switches it on."""
     d = np.linalg.norm(x.s.left_foot_pos[:, :2] - x.s.right_foot_pos[:, :2], axis=1)
-    lo, hi = x.robot.stage2_base_height, x.robot.stage3_base_height
-    risen = np.clip((x.s.base_height - lo) / (hi - lo), 0.0, 1.0)
-    return np.clip(d - x.robot.stance_width_max, 0.0, None) * risen
+    return rising_split(d, x.s.base_height, x.robot)
+
+
+def rising_split(feet_apart: np.ndarray, base_height: np.ndarray, robot: RobotDescription) -> np.ndarray:
+    """Metres of `feet_apart` beyond the robot's `stance_width_max`, times how far the base has risen from the
+    stage-II height (0) to the stage-III height (1): the price of `stance_width_penalty` and of the planner's
+    `stance_width` cost term, on any array shape."""
+    lo, hi = robot.stage2_base_height, robot.stage3_base_height
+    risen = np.clip((base_height - lo) / (hi - lo), 0.0, 1.0)
+    return np.clip(feet_apart - robot.stance_width_max, 0.0, None) * risen
 
 
 def base_velocity_limit_penalty(x: RewardInputs) -> np.ndarray:
