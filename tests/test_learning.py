@@ -1,6 +1,6 @@
 """The learning ladder of the real env (all `-m slow`): a learner that keeps a standing robot standing, teaches a
 falling policy to stand, and gets crouched robots up. Each rung failed before the fall termination and the
-unclipped critic (docs/training.md, "The learner: why PPO dropped standing robots"): standing starts went
+unclipped critic (docs/history.md, "The learner: why PPO dropped standing robots"): standing starts went
 97 % -> 2 % in 25 iterations.
 
 The task is the real env with the aids and randomization off, so a rung measures the learner, not the curricula.

@@ -21,6 +21,7 @@ from fallrec.training.rl.recipe import (
     Phase,
     PhaseProgress,
     RecipeError,
+    check_revision,
     load_recipe,
     recipe_from_dict,
     recipe_names,
@@ -55,6 +56,26 @@ def probe_env(cfg, num_envs, seed):
     return ProbeEnv(cfg, num_envs, seed)
 
 
+def crash_at_step(n: int):
+    """An env factory of ProbeEnvs whose n-th env step, counted over every env it builds, raises "power cut"."""
+    calls = {"n": 0}
+
+    def factory(cfg, num_envs, seed):
+        env = probe_env(cfg, num_envs, seed)
+        step = env.step
+
+        def counted(actions):
+            calls["n"] += 1
+            if calls["n"] == n:
+                raise RuntimeError("power cut")
+            return step(actions)
+
+        env.step = counted
+        return env
+
+    return factory
+
+
 def progress_lines(console: Console) -> list[str]:
     return [line for line in console.export_text().splitlines() if line.startswith("it ")]
 
@@ -79,6 +100,8 @@ def test_default_recipe_phases_carry_the_lineage_settings():
     assert first.algo.l2c2_fraction == 0.25 and not first.algo.overlap_collection
     assert last.algo.schedule == "fixed" and last.policy.std_range == (0.05, 0.4)
     assert last.env_overrides["termination.fall_penalty"] == 10.0 and recipe.phase_envs(len(names) - 1) == 2048
+    # every phase but the last ends once the check (the mean policy) stops gaining
+    assert recipe.check is not None and all(p.end_when.check_plateau for p in recipe.phases[:-1])
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -226,7 +249,7 @@ def test_resume_between_phases_and_inside_one(tmp_path):
     inside = read_checkpoint(tmp_path / "checkpoints" / "latest.pt", "fallrec-train")
     assert inside["iteration"] == 6 and inside["recipe_phase"] == {
         "recipe": "small", "index": 1, "name": "second", "start_iteration": 3, "held": 0, "done": False,
-        "budget_spent": False}
+        "budget_spent": False, "checks": [], "stale": 0}
     assert len(inside["episode_stats"]["unassisted"]) > 0
     crash["steps"] = None
     console = Console(record=True, width=400)
@@ -264,3 +287,75 @@ def test_cli_recipe_run_survives_kill_9_inside_its_second_phase(tmp_path):
     assert int(its[0].split()[1]) == saved["iteration"] + 1 and int(its[-1].split()[1]) == 11
     assert all("phase 2/2 second" in x for x in its)
     assert (out / "policy.onnx").is_file()
+
+
+# ------------------------------------------------------------------------------------------- revisions
+
+
+def _progress(index: int, start: int, done: bool = False) -> PhaseProgress:
+    return PhaseProgress("small", index, ["first", "second"][index], start, done=done)
+
+
+def test_a_revision_may_change_what_has_not_run_and_nothing_that_has():
+    base = small_recipe({"name": "first", "num_envs": 8, "iterations": 10},
+                        {"name": "second", "num_envs": 8, "iterations": 5})
+    old = recipe_from_dict(base, "small")
+
+    def revised(**changes):
+        data = json.loads(json.dumps(base))
+        for index, fields in changes.items():
+            data["phases"][int(index[1:])].update(fields)
+        return recipe_from_dict(data, "small")
+
+    # inside phase 1 at iteration 4: its cap and end rule, and phase 2, may change
+    check_revision(old, revised(p0={"iterations": 6, "end_when": {"unassisted_success": 0.5}},
+                                p1={"stages": ["polish"], "num_envs": 16}), _progress(0, 0), 4)
+    with pytest.raises(RecipeError, match="its stages, `set` and robots may not change"):
+        check_revision(old, revised(p0={"stages": ["polish"]}), _progress(0, 0), 4)
+    with pytest.raises(RecipeError, match="its stages, `set` and robots may not change"):
+        check_revision(old, revised(p0={"num_envs": 16}), _progress(0, 0), 4)
+    with pytest.raises(RecipeError, match="would end at iteration 4, the run is at 4"):
+        check_revision(old, revised(p0={"iterations": 4}), _progress(0, 0), 4)
+    # phase 1 done: it may not change at all; phase 2 has not begun
+    check_revision(old, revised(p1={"stages": ["polish"]}), _progress(0, 0, done=True), 10)
+    with pytest.raises(RecipeError, match="phase 1 \\(first\\) already ran"):
+        check_revision(old, revised(p0={"iterations": 12}), _progress(0, 0, done=True), 10)
+    with pytest.raises(RecipeError, match="keeps the recipe's name"):
+        check_revision(old, recipe_from_dict(base, "other"), _progress(0, 0), 4)
+    with pytest.raises(RecipeError, match="`set` changed"):
+        check_revision(old, recipe_from_dict({**base, "set": {**SMALL, "algo.entropy_coef": 0.0}}, "small"),
+                       _progress(0, 0), 4)
+
+
+def test_resume_under_a_revised_recipe_continues_and_keeps_the_old_one_on_record(tmp_path):
+    old = recipe_from_dict(small_recipe({"name": "first", "num_envs": 8, "iterations": 8},
+                                        {"name": "second", "num_envs": 8, "iterations": 2}), "small")
+    with pytest.raises(RuntimeError, match="power cut"):
+        run_recipe(old, tmp_path, env_factory=crash_at_step(8 * 4 + 3), console=Console(record=True), progress=False)
+    new = recipe_from_dict(small_recipe({"name": "first", "num_envs": 8, "iterations": 6},
+                                        {"name": "second", "num_envs": 16, "iterations": 3}), "small")
+    console = Console(record=True, width=400)
+    run_recipe(new, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
+    lines = progress_lines(console)
+    assert [int(x.split()[1]) for x in lines] == [5, 6, 7, 8, 9]  # phase 1 to its new cap 6, phase 2 three more
+    assert all("phase 2/2" in x for x in lines[2:])
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["recipe"]["phases"][0]["iterations"] == 6 and config["run"]["num_envs"] == 16
+    [revision] = config["recipe_revisions"]
+    assert revision["iteration"] == 4 and revision["recipe"]["phases"][0]["iterations"] == 8
+
+
+def test_recipe_update_is_checked_before_training(tmp_path):
+    path = tmp_path / "rev.toml"
+    path.write_text(TINY.read_text())
+    out = tmp_path / "run"
+    recipe = load_recipe(str(path))
+    with pytest.raises(RuntimeError, match="power cut"):
+        run_recipe(recipe, out, env_factory=crash_at_step(8 * 2 + 3), console=Console(record=True), progress=False)
+    path.write_text(TINY.read_text().replace('name = "first"\nnum_envs = 8', 'name = "first"\nnum_envs = 4'))
+    args = build_parser().parse_args(["--out", str(out), "--resume", "--recipe-update", "--recipe", str(path)])
+    with pytest.raises(RecipeError, match="robots may not change"):
+        _recipe_run(args)
+    args = build_parser().parse_args(["--out", str(out), "--recipe-update"])
+    with pytest.raises(ValueError, match="pass it with --resume"):
+        _recipe_run(args)

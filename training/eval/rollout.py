@@ -182,21 +182,15 @@ def trial_postures(trials: int, num_postures: int) -> np.ndarray:
     return np.arange(trials) % num_postures
 
 
-# Checkpoint metadata key -> EnvCfg field: the robot and action mapping the policy was trained with.
-METADATA_ENV_FIELDS = {"robot": "robot", "action_scale": "action.scale", "action_mode": "action.mode",
-                       "action_clip": "action.clip"}
-
-
 def env_cfg_for(cfg: EvalCfg, metadata: dict):
-    """EnvCfg of the evaluation: a trial env (TRIAL_ENV; pushes are ours, --push-mps) with the checkpoint's robot
-    and action mapping and the CLI's conditions."""
-    from fallrec.training.sim.config import TRIAL_ENV, env_cfg_from_overrides
+    """EnvCfg of the evaluation: a trial env for the checkpoint's robot and action mapping (config.trial_env_cfg;
+    pushes are ours, --push-mps) with the CLI's conditions."""
+    from fallrec.training.sim.config import trial_env_cfg
 
-    overrides = {**TRIAL_ENV, "nthread": cfg.threads, "randomization.enabled": cfg.randomize}
-    overrides |= {field: metadata[key] for key, field in METADATA_ENV_FIELDS.items() if key in metadata}
+    overrides = {"nthread": cfg.threads, "randomization.enabled": cfg.randomize}
     if cfg.slope_deg:
         overrides |= {"terrain.slope_fraction": 1.0, "terrain.slope_deg": cfg.slope_deg}
-    return env_cfg_from_overrides(overrides)
+    return trial_env_cfg(metadata, overrides)
 
 
 class PushState:

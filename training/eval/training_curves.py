@@ -1,5 +1,5 @@
-"""Training curves (unassisted and training success, mean reward) of one or more runs, against samples and
-against training compute time, as a plotly HTML figure.
+"""Training curves (the check's and the probe's unassisted success, training success, mean reward) of one or more
+runs, against samples and against training compute time, as a plotly HTML figure.
 
     python -m fallrec.training.eval.training_curves runs/NAME [runs/OTHER ...] --out curves.html
         [--csv runs/NAME/curves.csv]
@@ -24,16 +24,18 @@ import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-CURVES = (("Train/unassisted_success", "unassisted success (probe slice)"),
+CURVES = (("Check/success", "unassisted success of the mean policy (check)"),
+          ("Train/unassisted_success", "unassisted success (probe slice)"),
           ("Train/success_rate", "success rate (with training aids)"), ("Train/mean_reward", "mean episode return"))
 # Seconds per iteration, summed into the compute-time axis (pauses between iterations are not counted): the
 # iteration's wall time where it was logged (an overlapped iteration takes less than its collect + learn, which
 # ran side by side), else collect + learn.
 WALL_TAG = "Perf/iteration_time"
 TIME_TAGS = ("Perf/collection_time", "Perf/learning_time")
+CHECK_TIME_TAG = "Perf/check_time"  # a check (rl/check.py) runs after its iteration: added on top
 # Kept in curves.csv besides the plotted curves: what a reader of the campaign needs to see next to them.
 EXTRA_TAGS = ("Policy/mean_std", "Curriculum/assist_force_fraction", "Curriculum/randomization_scale", *TIME_TAGS,
-              WALL_TAG)
+              WALL_TAG, CHECK_TIME_TAG, "Check/never_stood", "Check/fell_after_standing", "Recipe/phase")
 CSV_NAME = "curves.csv"
 MAX_POINTS = 1500  # per line of the figure (the csv keeps every iteration)
 
@@ -72,12 +74,15 @@ def write_csv(curves: Curves, path: Path) -> None:
 
 
 def iteration_seconds(curves: Curves) -> dict[int, float]:
-    """Iteration -> its training compute in seconds (WALL_TAG where logged, else the sum of TIME_TAGS)."""
+    """Iteration -> its training compute in seconds (WALL_TAG where logged, else the sum of TIME_TAGS), plus the
+    check after it, if one ran."""
     per_it: dict[int, float] = {}
     for tag in TIME_TAGS:
         for it, seconds in curves.get(tag, []):
             per_it[it] = per_it.get(it, 0.0) + seconds
     per_it.update(curves.get(WALL_TAG, []))
+    for it, seconds in curves.get(CHECK_TIME_TAG, []):
+        per_it[it] = per_it.get(it, 0.0) + seconds
     return per_it
 
 

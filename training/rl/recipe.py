@@ -2,7 +2,8 @@
 
 A recipe is a TOML file (training/rl/recipes/<name>.toml, or any path). Each phase names its settings (a base
 preset, stages applied in order, then `set` fields), its number of robots and how long it runs: an iteration cap,
-and optionally an end condition on Train/unassisted_success. Phases continue one run: the same networks, optimizer,
+and optionally an end condition: on the trainer's check of the mean policy (rl/check.py, `check = {...}`), or on
+Train/unassisted_success (the probe slice, sampled actions). Phases continue one run: the same networks, optimizer,
 normalizers, curricula and random streams, in one run directory, with iterations counted across phases.
 
     description = "..."
@@ -10,6 +11,8 @@ normalizers, curricula and random streams, in one run directory, with iterations
     set = { "algo.l2c2_fraction" = 0.25 }   # fields every phase sets first (optional)
     max_samples = 50_000_000           # a sample budget (optional): the run ends once another iteration would
                                        # pass it, in whichever phase it is (PhaseProgress.budget_spent)
+
+    check = { every = 100, trials = 256 }   # optional: the mean policy on fixed unassisted trials (rl/check.py)
 
     [warm_start]                       # optional: clone the planner before phase 1 (WarmStart, rl/bc.py)
     robots = 192
@@ -21,7 +24,7 @@ normalizers, curricula and random streams, in one run directory, with iterations
     iterations = 4000                  # the cap
     stages = ["quiet"]                 # rl/presets.py STAGES, applied in order
     set = { "algo.overlap_collection" = true }   # then the phase's own fields
-    end_when = { unassisted_success = 0.5, hold_iterations = 20, min_iterations = 500 }
+    end_when = { check_success = 0.5 }  # or check_plateau = 3, or unassisted_success = 0.5 (EndCondition)
 
 `extends = "default"` starts from another recipe's fields and replaces those the file sets. The whole recipe is
 copied into the run's config.json, so a resumed run follows the recipe it started with even if
@@ -38,7 +41,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fallrec.training.rl.presets import Preset, apply_overrides, get_preset, staged_preset
+from fallrec.training.rl.check import CheckCfg
+from fallrec.training.rl.presets import Preset, apply_overrides, get_preset, preset_identity, staged_preset
 
 RECIPE_DIR = Path(__file__).resolve().parent / "recipes"
 DEFAULT_RECIPE = "default"
@@ -50,13 +54,28 @@ class RecipeError(ValueError):
 
 @dataclass(frozen=True)
 class EndCondition:
-    """A phase ends early once Train/unassisted_success (the probe robots' success over their last 256 episodes)
-    has been at least `unassisted_success` for `hold_iterations` iterations in a row, counting from the phase's
-    `min_iterations`-th iteration (so a phase runs at least max(min_iterations, hold_iterations) iterations)."""
+    """When a phase ends before its cap; exactly one of the three rules, counted from the phase's
+    `min_iterations`-th iteration:
 
-    unassisted_success: float
+    - `check_success`: the first check (rl/check.py: the mean policy, fixed unassisted trials) with at least this
+      success ends the phase;
+    - `check_plateau`: the phase ends after this many checks in a row that did not beat the phase's best check by
+      at least `min_gain` (a plateau of what fallrec-eval measures);
+    - `unassisted_success`: Train/unassisted_success (the probe robots' success over their last 256 episodes,
+      sampled actions) has been at least this for `hold_iterations` iterations in a row.
+
+    The check rules need the recipe's `check`."""
+
+    unassisted_success: float | None = None
     hold_iterations: int = 10
     min_iterations: int = 0
+    check_success: float | None = None
+    check_plateau: int | None = None
+    min_gain: float = 0.01
+
+    @property
+    def needs_check(self) -> bool:
+        return self.check_success is not None or self.check_plateau is not None
 
 
 @dataclass(frozen=True)
@@ -91,6 +110,7 @@ class Recipe:
     max_samples: int | None = None     # sample budget: the run ends before an iteration that would pass it
     rebased: bool = False              # `preset` is not the recipe file's (with_base): names carry it
     warm_start: WarmStart | None = None  # a behaviour-cloning start before phase 1 (optional)
+    check: CheckCfg | None = None      # the trainer's check of the mean policy (optional; rl/check.py)
 
     def phase_preset(self, index: int) -> Preset:
         """The settings phase `index` trains under: the base preset, the recipe's `set` fields, the phase's stages in
@@ -126,7 +146,8 @@ class Recipe:
 
 @dataclass
 class PhaseProgress:
-    """Where a recipe run is; stored in every checkpoint. `held`: iterations in a row the end condition held."""
+    """Where a recipe run is; stored in every checkpoint. `held`: iterations in a row the probe rule held;
+    `checks`: the phase's checks as [iteration, success]; `stale`: checks in a row without a new best."""
 
     recipe: str
     index: int
@@ -135,16 +156,29 @@ class PhaseProgress:
     held: int = 0
     done: bool = False
     budget_spent: bool = False  # ended by the recipe's sample budget (no phase after it runs)
+    checks: list = field(default_factory=list)
+    stale: int = 0
 
-    def advance(self, phase: Phase, iteration: int, unassisted_success: float | None) -> bool:
-        """Account for completed iteration `iteration`; True (and `done`) when the phase ends with it."""
+    def advance(self, phase: Phase, iteration: int, unassisted_success: float | None,
+                check_success: float | None = None) -> bool:
+        """Account for completed iteration `iteration` (and its check's success, if one ran after it); True (and
+        `done`) when the phase ends with it."""
         cond = phase.end_when
-        if cond is not None:
-            ran = iteration - self.start_iteration
-            met = unassisted_success is not None and unassisted_success >= cond.unassisted_success
-            self.held = self.held + 1 if met and ran >= cond.min_iterations else 0
-            if self.held >= cond.hold_iterations:
-                self.done = True
+        ran = iteration - self.start_iteration
+        if check_success is not None:
+            best = max((s for _, s in self.checks), default=None)
+            gained = best is None or check_success >= best + (cond.min_gain if cond is not None else 0.0)
+            self.stale = 0 if gained else self.stale + 1
+            self.checks.append([iteration, check_success])
+        if cond is not None and ran >= cond.min_iterations:
+            if cond.unassisted_success is not None:
+                met = unassisted_success is not None and unassisted_success >= cond.unassisted_success
+                self.held = self.held + 1 if met else 0
+                self.done |= self.held >= cond.hold_iterations
+            if cond.check_success is not None and check_success is not None:
+                self.done |= check_success >= cond.check_success
+            if cond.check_plateau is not None and check_success is not None:
+                self.done |= self.stale >= cond.check_plateau
         if iteration >= self.start_iteration + phase.iterations:
             self.done = True
         return self.done
@@ -172,14 +206,7 @@ def _phase_from_dict(data: dict[str, Any], where: str) -> Phase:
     data = dict(data)
     end = data.pop("end_when", None)
     if end is not None:
-        cond_fields = {f.name for f in dataclasses.fields(EndCondition)}
-        if not isinstance(end, dict) or set(end) - cond_fields or "unassisted_success" not in end:
-            raise RecipeError(f"{where}: end_when takes unassisted_success (required), hold_iterations and "
-                              f"min_iterations; got {end!r}")
-        end = EndCondition(**end)
-        if not 0.0 < end.unassisted_success <= 1.0 or end.hold_iterations < 1 or end.min_iterations < 0:
-            raise RecipeError(f"{where}: end_when needs 0 < unassisted_success <= 1, hold_iterations >= 1, "
-                              f"min_iterations >= 0; got {end}")
+        end = _end_condition(end, where)
     overrides = {str(k): _tuples(v) for k, v in dict(data.pop("set", {})).items()}
     phase = Phase(**{**data, "stages": tuple(data.get("stages", ())), "set": overrides, "end_when": end})
     if not isinstance(phase.iterations, int) or phase.iterations < 1:
@@ -187,6 +214,52 @@ def _phase_from_dict(data: dict[str, Any], where: str) -> Phase:
     if phase.num_envs is not None and (not isinstance(phase.num_envs, int) or phase.num_envs < 1):
         raise RecipeError(f"{where}: num_envs must be a positive integer, got {phase.num_envs!r}")
     return phase
+
+
+def describe_end(cond: EndCondition) -> str:
+    """The rule in words, for the trainer's phase line."""
+    after = f" (from the phase's iteration {cond.min_iterations})" if cond.min_iterations else ""
+    if cond.check_success is not None:
+        return f"at the first check with success >= {cond.check_success:.0%}{after}"
+    if cond.check_plateau is not None:
+        return (f"after {cond.check_plateau} checks in a row without a gain of {cond.min_gain:.0%} over the phase's "
+                f"best{after}")
+    return (f"once unassisted success >= {cond.unassisted_success:.0%} for {cond.hold_iterations} "
+            f"iterations{after}")
+
+
+def _end_condition(end: Any, where: str) -> EndCondition:
+    fields = {f.name for f in dataclasses.fields(EndCondition)}
+    rules = ("check_success", "check_plateau", "unassisted_success")
+    if not isinstance(end, dict) or set(end) - fields or sum(end.get(k) is not None for k in rules) != 1:
+        raise RecipeError(f"{where}: end_when takes one of check_success, check_plateau or unassisted_success, "
+                          f"and min_iterations, min_gain (check_plateau) or hold_iterations (unassisted_success); "
+                          f"got {end!r}")
+    cond = EndCondition(**end)
+    for name in ("check_success", "unassisted_success"):
+        value = getattr(cond, name)
+        if value is not None and not 0.0 < value <= 1.0:
+            raise RecipeError(f"{where}: end_when needs 0 < {name} <= 1, got {value!r}")
+    if cond.check_plateau is not None and (not isinstance(cond.check_plateau, int) or cond.check_plateau < 1):
+        raise RecipeError(f"{where}: end_when check_plateau must be a positive integer, got {cond.check_plateau!r}")
+    if cond.hold_iterations < 1 or cond.min_iterations < 0 or not 0.0 <= cond.min_gain < 1.0:
+        raise RecipeError(f"{where}: end_when needs hold_iterations >= 1, min_iterations >= 0, 0 <= min_gain < 1; "
+                          f"got {cond}")
+    return cond
+
+
+def _check_from_dict(data: Any, where: str) -> CheckCfg | None:
+    if data is None:
+        return None
+    known = {f.name for f in dataclasses.fields(CheckCfg)}
+    if not isinstance(data, dict) or set(data) - known:
+        raise RecipeError(f"{where}: takes {', '.join(sorted(known))}; got {data!r}")
+    cfg = CheckCfg(**{**data, "env": {str(k): _tuples(v) for k, v in dict(data.get("env", {})).items()}})
+    try:
+        cfg.validate(where)
+    except ValueError as err:
+        raise RecipeError(str(err)) from None
+    return cfg
 
 
 def _warm_start_from_dict(data: dict[str, Any] | None, where: str) -> WarmStart | None:
@@ -207,10 +280,11 @@ def recipe_from_dict(data: dict[str, Any], name: str) -> Recipe:
     stage, preset or field is reported before any training."""
     data = dict(data)
     data.pop("name", None)
-    unknown = set(data) - {"description", "preset", "set", "phases", "max_samples", "rebased", "warm_start"}
+    unknown = set(data) - {"description", "preset", "set", "phases", "max_samples", "rebased", "warm_start",
+                           "check"}
     if unknown:
         raise RecipeError(f"recipe {name!r}: unknown field(s) {sorted(unknown)}; known: description, preset, set, "
-                          "phases, max_samples, warm_start")
+                          "phases, max_samples, warm_start, check")
     budget = data.get("max_samples")
     if budget is not None and (not isinstance(budget, int) or isinstance(budget, bool) or budget < 1):
         raise RecipeError(f"recipe {name!r}: max_samples must be a positive integer, got {budget!r}")
@@ -225,7 +299,12 @@ def recipe_from_dict(data: dict[str, Any], name: str) -> Recipe:
     recipe = Recipe(name=name, preset=data.get("preset", "cpu"), phases=phases,
                     description=data.get("description", ""), set=common, max_samples=budget,
                     rebased=bool(data.get("rebased", False)),
-                    warm_start=_warm_start_from_dict(data.get("warm_start"), f"recipe {name!r}, warm_start"))
+                    warm_start=_warm_start_from_dict(data.get("warm_start"), f"recipe {name!r}, warm_start"),
+                    check=_check_from_dict(data.get("check"), f"recipe {name!r}, check"))
+    for phase in phases:
+        if phase.end_when is not None and phase.end_when.needs_check and recipe.check is None:
+            raise RecipeError(f"recipe {name!r}, phase {phase.name}: end_when on checks needs the recipe's "
+                              "`check = { every = ..., trials = ... }`")
     first = None
     for i in range(len(phases)):
         try:
@@ -238,6 +317,40 @@ def recipe_from_dict(data: dict[str, Any], name: str) -> Recipe:
                               f"({networks} vs {first}); phases continue one set of networks")
         first = first or networks
     return recipe
+
+
+def check_revision(old: Recipe, new: Recipe, progress: PhaseProgress, iteration: int) -> None:
+    """Whether a run of `old` whose latest checkpoint is at `iteration`, in phase `progress`, may continue under
+    `new` (`fallrec-train --resume --recipe-update`): a revision of the same recipe that keeps what already ran.
+    Finished phases stay as they were; a phase in progress keeps its name, settings and robots (its cap, its end
+    rule and the recipe's check may change); later phases are free. RecipeError names what differs."""
+    phase_index = progress.index + 1 if progress.done else progress.index
+    where = f"recipe {new.name!r} cannot revise the run's"
+    if new.name != old.name:
+        raise RecipeError(f"{where} recipe {old.name!r}: a revision keeps the recipe's name (its phases' presets "
+                          "carry it)")
+    for name in ("preset", "set", "rebased", "max_samples", "warm_start"):
+        if getattr(new, name) != getattr(old, name):
+            raise RecipeError(f"{where}: `{name}` changed ({getattr(old, name)!r} -> {getattr(new, name)!r}); "
+                              "the run was trained under the old one")
+    if len(new.phases) <= phase_index:
+        raise RecipeError(f"{where}: it has {len(new.phases)} phases, the run is in phase {phase_index + 1}")
+    for i in range(phase_index):
+        if new.phases[i] != old.phases[i]:
+            raise RecipeError(f"{where}: phase {i + 1} ({old.phases[i].name}) already ran and may not change")
+    if progress.done:
+        return
+    cur_old, cur_new = old.phases[phase_index], new.phases[phase_index]
+    if cur_new.name != cur_old.name:
+        raise RecipeError(f"{where}: the run is in phase {cur_old.name!r}, the revision's phase {phase_index + 1} "
+                          f"is {cur_new.name!r}")
+    if (preset_identity(new.phase_preset(phase_index)) != preset_identity(old.phase_preset(phase_index))
+            or new.phase_envs(phase_index) != old.phase_envs(phase_index)):
+        raise RecipeError(f"{where}: phase {cur_old.name!r} is running; its stages, `set` and robots may not "
+                          "change (only its cap and end rule)")
+    if progress.start_iteration + cur_new.iterations <= iteration:
+        raise RecipeError(f"{where}: phase {cur_old.name!r} would end at iteration "
+                          f"{progress.start_iteration + cur_new.iterations}, the run is at {iteration}")
 
 
 def _network_shape(preset: Preset) -> dict[str, Any]:

@@ -28,6 +28,7 @@ import torch
 import torch.distributed as dist
 from rich.console import Console
 
+from fallrec.training.rl.check import CheckCfg
 from fallrec.training.rl.export import export_checkpoint
 from fallrec.training.rl.policy_io import TRAIN_FORMAT, CheckpointError, read_checkpoint
 from fallrec.training.rl.presets import (
@@ -40,7 +41,15 @@ from fallrec.training.rl.presets import (
     staged_preset,
     with_added_fields,
 )
-from fallrec.training.rl.recipe import DEFAULT_RECIPE, Recipe, describe_recipes, load_recipe, recipe_from_dict
+from fallrec.training.rl.recipe import (
+    DEFAULT_RECIPE,
+    PhaseProgress,
+    Recipe,
+    check_revision,
+    describe_recipes,
+    load_recipe,
+    recipe_from_dict,
+)
 from fallrec.training.rl.trainer import (
     Distributed,
     Trainer,
@@ -94,6 +103,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=None,
                         help="collect the next rollout while the update runs (AlgoCfg.overlap_collection; default: "
                              "the preset's, on for cpu); part of a run's settings, so a resumed run keeps its own")
+    parser.add_argument("--recipe-update", action="store_true",
+                        help="with --resume of a recipe run: continue under the recipe file's current version "
+                             "(--recipe, default the run's): caps, end rules, the check and phases not yet begun may "
+                             "change, what already ran may not; recorded in config.json (recipe_revisions)")
+    parser.add_argument("--check-every", type=int, default=None, metavar="K",
+                        help="a preset or stage run: every K iterations run the mean policy on --check-trials fixed "
+                             "unassisted trials (rl/check.py; TensorBoard Check/success); a recipe sets its own "
+                             "`check`")
+    parser.add_argument("--check-trials", type=int, default=CheckCfg.trials, metavar="N",
+                        help=f"trials per check (default {CheckCfg.trials})")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                         help="torch.compile the update's actor and critic (AlgoCfg.torch_compile), default on: ~25%% "
                              "faster updates; the first run on a machine compiles ~1 min (cached after); eager if it "
@@ -155,9 +174,14 @@ def _recipe_run(args: argparse.Namespace) -> Recipe | None:
         if args.recipe and Path(args.recipe).stem != saved["name"]:
             raise ValueError(f"{args.out} runs recipe {saved['name']!r}, not {args.recipe!r}")
         recipe = recipe_from_dict(saved, saved["name"])
+        if args.recipe_update:
+            recipe = _revised_recipe(args, recipe)
         if args.preset is not None and args.preset != recipe.preset:
             raise ValueError(f"{args.out} runs recipe {recipe.name!r} on preset {recipe.preset!r}, not "
                              f"{args.preset!r}")
+    elif args.recipe_update:
+        raise ValueError("--recipe-update revises the recipe of a run being resumed: pass it with --resume and the "
+                         "--out of a recipe run")
     elif args.recipe or (args.preset is None and args.init_from is None and not args.resume):
         recipe = load_recipe(args.recipe or DEFAULT_RECIPE)
         if args.recipe and args.preset is not None:  # the recipe's phases on another base preset
@@ -167,11 +191,25 @@ def _recipe_run(args: argparse.Namespace) -> Recipe | None:
     check_recipe_start(args.init_from, args.resume)  # here too: a bad start is one line, before torch starts
     given = [flag for flag, value in (("--stage", args.stage), ("--iterations", args.iterations),
                                       ("--num-envs", args.num_envs), ("--overlap", args.overlap),
-                                      ("--set", args.overrides)) if value]
+                                      ("--set", args.overrides), ("--check-every", args.check_every)) if value]
     if given:
         raise ValueError(f"{', '.join(given)}: a recipe sets every phase's settings and length (recipe "
                          f"{recipe.name!r}); edit or copy its .toml, or train a --preset instead")
     return recipe
+
+
+def _revised_recipe(args: argparse.Namespace, saved: Recipe) -> Recipe:
+    """The recipe file's current version for a resumed run, checked against what the run already trained
+    (recipe.check_revision)."""
+    latest = Path(args.out) / "checkpoints" / "latest.pt"
+    if not latest.is_file():
+        raise ValueError(f"{args.out}: no checkpoint yet; a run that has not trained starts under the current file")
+    data = read_checkpoint(latest, TRAIN_FORMAT)
+    new = load_recipe(args.recipe or saved.name)
+    if saved.rebased or saved.max_samples is not None:  # a run on another base or budget (table3.py's rows)
+        new = new.with_base(preset=saved.preset if saved.rebased else None, max_samples=saved.max_samples)
+    check_revision(saved, new, PhaseProgress.from_state(data["recipe_phase"]), data["iteration"])
+    return new
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -225,10 +263,18 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"[red]error:[/red] {err}")
         return 2
     preset.algo.torch_compile = args.compile
+    try:
+        check = None
+        if args.check_every is not None:
+            check = CheckCfg(every=args.check_every, trials=args.check_trials)
+            check.validate("--check-every/--check-trials")
+    except ValueError as err:
+        console.print(f"[red]error:[/red] {err}")
+        return 2
 
     def start(device: str) -> None:
         trainer = Trainer(preset, args.out, num_envs, seed, device, args.resume, distributed=distributed,
-                          console=console, init_from=args.init_from)
+                          console=console, init_from=args.init_from, check=check)
         if distributed.is_main:
             console.print(f"[bold]fallrec-train[/bold] preset {preset.name}, {num_envs} envs x "
                           f"{distributed.world_size} proc, iteration {trainer.iteration} -> {iterations}, "

@@ -24,8 +24,10 @@ import torch
 import torch.distributed as dist
 from rich.console import Console
 
-from fallrec.training.rl.export import default_env_factory, export_checkpoint, write_policy
+from fallrec.training.rl.check import Check, CheckCfg, CheckResult
+from fallrec.training.rl.export import default_env_factory, export_checkpoint, policy_metadata, write_policy
 from fallrec.training.rl.overlap import RolloutWorker, collect_rollout
+from fallrec.training.rl.policy import DeterministicPolicy
 from fallrec.training.rl.policy_io import (
     FORMAT_VERSION,
     TRAIN_FORMAT,
@@ -36,7 +38,7 @@ from fallrec.training.rl.policy_io import (
 )
 from fallrec.training.rl.ppo import MoEPPO
 from fallrec.training.rl.presets import Preset, config_diff, preset_identity, with_added_fields
-from fallrec.training.rl.recipe import PhaseProgress, Recipe
+from fallrec.training.rl.recipe import PhaseProgress, Recipe, describe_end
 from fallrec.training.sim.config import env_cfg_from_overrides
 
 
@@ -153,6 +155,7 @@ class Trainer:
         init_from: str | os.PathLike | None = None,
         recipe: Recipe | None = None,
         phase_index: int = 0,
+        check: CheckCfg | None = None,
     ) -> None:
         self.export_on_finish = export_on_finish
         # A recipe run (recipe.py): the recipe, and which phase of it this Trainer runs (set once restored).
@@ -167,6 +170,8 @@ class Trainer:
         self.init_from = None if init_from is None else {"checkpoint": str(init_from)}
         # Where the actor of a run started from a warm start (rl/bc.py) came from; kept in every checkpoint.
         self.warm_start: dict | None = None
+        # Earlier versions of the recipe this run trained under (fallrec-train --resume --recipe-update).
+        self.recipe_revisions: list[dict] = []
         identity = preset_identity(preset)
         self.run_config = {
             "preset": identity,
@@ -200,6 +205,8 @@ class Trainer:
             self._load_latest()
         elif self.init_from is not None:
             self._start_from(Path(self.init_from["checkpoint"]))
+        if self.recipe_revisions and "iteration" not in self.recipe_revisions[-1]:
+            self.recipe_revisions[-1]["iteration"] = self.iteration  # where the revision took over
         if recipe is not None and self.phase is None:  # a phase that starts now (not restored from a checkpoint)
             self.phase = PhaseProgress(recipe.name, phase_index, recipe.phases[phase_index].name, self.iteration)
         # Overlapped collection (AlgoCfg.overlap_collection, overlap.py); one process only: with torchrun the
@@ -213,6 +220,9 @@ class Trainer:
                 self.worker.generator.set_state(self._collector_rng)
         if self.dist.enabled:
             self.alg.broadcast_parameters()
+        # The check of the mean policy (check.py): a recipe's, or the caller's; on the main process only.
+        check = check if check is not None else (recipe.check if recipe is not None else None)
+        self.check = Check(check, policy_metadata(self.env, preset), self.env_cfg.nthread) if check else None
         self.writer = None
         if self.dist.is_main:
             from torch.utils.tensorboard import SummaryWriter
@@ -232,11 +242,22 @@ class Trainer:
             if mismatch:
                 raise CheckpointError(f"{config_path}: the run was started with different settings: {mismatch}")
             self.init_from = saved.get("init_from")
+            self._keep_revisions(saved)
             return
         if (self.ckpt_dir / "latest.pt").exists() and not next_phase:
             raise FileExistsError(f"{self.out} already holds a run; pass --resume or choose another --out")
+        if next_phase and config_path.is_file():
+            self._keep_revisions(json.loads(config_path.read_text()))
         if self.dist.is_main:
             self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+
+    def _keep_revisions(self, saved: dict) -> None:
+        """The run's earlier recipe versions stay on record; a recipe that differs from the one config.json holds
+        (--recipe-update) adds that one, with the iteration it was replaced at."""
+        self.recipe_revisions = list(saved.get("recipe_revisions", []))
+        if self.recipe is not None and "recipe" in saved and _as_json(saved["recipe"]) != _as_json(
+                self.recipe.to_dict()):
+            self.recipe_revisions.append({"recipe": saved["recipe"], "revised_at": time.strftime("%Y-%m-%dT%H:%M:%S")})
 
     def _write_config(self) -> None:
         env_cfg = dataclasses.asdict(self.env_cfg)
@@ -248,6 +269,8 @@ class Trainer:
             data["warm_start"] = self.warm_start
         if self.recipe is not None:
             data["recipe"] = self.recipe.to_dict()
+            if self.recipe_revisions:
+                data["recipe_revisions"] = self.recipe_revisions
             data["phase"] = {"index": self.phase.index, "name": self.phase.name,
                              "start_iteration": self.phase.start_iteration}
         tmp = self.out / ".config.json.tmp"
@@ -448,11 +471,15 @@ class Trainer:
                 ready = prefetch
                 self.iteration += 1
                 self.total_samples += samples_per_it
+                checked = self._run_check()
                 if self.phase is not None:
                     phase_done = self.phase.advance(self.recipe.phases[self.phase.index], self.iteration,
-                                                    self.stats.unassisted_success_rate)
+                                                    self.stats.unassisted_success_rate,
+                                                    checked.success if checked is not None else None)
                     phase_done = self._budget_spent(samples_per_it) or phase_done
                 line = self._log(losses, times, samples_per_it)
+                if checked is not None:
+                    line += "\n" + self._log_check(checked)
                 if bar is not None:
                     bar.update(task, completed=self.iteration)
                 if self.dist.is_main:
@@ -469,7 +496,30 @@ class Trainer:
                 self.export()
             self.writer.flush()
 
+    def _run_check(self) -> CheckResult | None:
+        """The check due after this iteration (every CheckCfg.every iterations), on every rank the same policy;
+        the main process runs it and the others take its success, so a recipe's phases end together."""
+        if self.check is None or self.iteration % self.check.cfg.every != 0:
+            return None
+        result = None
+        if self.dist.is_main:
+            result = self.check.run(DeterministicPolicy.from_actor(self.alg.actor), self.iteration)
+        if self.dist.enabled:
+            shared = [result]
+            dist.broadcast_object_list(shared, src=0)
+            result = shared[0]
+        return result
+
+    def _log_check(self, result: CheckResult) -> str:
+        if self.writer is not None:
+            for key in ("success", "never_stood", "fell_after_standing", "unstable"):
+                self.writer.add_scalar(f"Check/{key}", getattr(result, key), self.iteration)
+            self.writer.add_scalar("Perf/check_time", result.seconds, self.iteration)
+        return result.line(self.check.cfg.trials)
+
     def close(self) -> None:
+        if self.check is not None:
+            self.check.close()
         if self.writer is not None:
             self.writer.close()
         if hasattr(self.env, "close"):
@@ -540,6 +590,10 @@ class Trainer:
     def export(self) -> None:
         """Inference checkpoint and ONNX (with deployment metadata) of the final policy."""
         write_policy(self.out, self.alg.actor, self.env, self.preset, self.iteration)
+
+
+def _as_json(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=str))
 
 
 def _percent(rate: float | None) -> str:
@@ -662,9 +716,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, seed: int = 0, device: st
         phase = recipe.phases[i]
         end = trainer.phase.start_iteration + phase.iterations
         if trainer.dist.is_main:
-            until = "" if phase.end_when is None else (
-                f", or once unassisted success >= {phase.end_when.unassisted_success:.0%} for "
-                f"{phase.end_when.hold_iterations} iterations")
+            until = "" if phase.end_when is None else ", or " + describe_end(phase.end_when)
             console.print(f"[bold]fallrec-train[/bold] recipe {recipe.name}, phase {i + 1}/{last + 1} "
                           f"{phase.name}: {trainer.preset.name}, {trainer.num_envs} envs, iteration "
                           f"{trainer.iteration} -> at most {end}{until}, out {out}")

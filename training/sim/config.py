@@ -97,7 +97,7 @@ class ResetCfg:
     # Fallen postures the curriculum samples; "arbitrary" and "stand" are mixed in with fixed fractions.
     postures: tuple[str, ...] = ("supine", "prone", "left", "right")
     # Standing and crouched starts keep balance data in every batch: a learner fed mostly lying robots lost the
-    # ability to balance (docs/training.md, "The learner: why PPO dropped standing robots"); crouched starts are
+    # ability to balance (docs/history.md, "The learner: why PPO dropped standing robots"); crouched starts are
     # the last phase of a get-up (feet on the ground, knees bent up to a deep squat), the first rung of reversing
     # the task.
     arbitrary_fraction: float = 0.1
@@ -261,6 +261,20 @@ TRIAL_ENV: dict[str, Any] = {
     "termination.fall_after_stand": False,
     "terrain.slope_fraction": 0.0,
 }
+
+
+# Policy metadata key (rl/export.py `policy_metadata`, in every policy.pt / ONNX) -> EnvCfg field: the robot and
+# action mapping a policy was trained with, which its trials must use.
+POLICY_ENV_FIELDS: dict[str, str] = {"robot": "robot", "action_scale": "action.scale", "action_mode": "action.mode",
+                                     "action_clip": "action.clip"}
+
+
+def trial_env_cfg(metadata: dict[str, Any], overrides: dict[str, Any] | None = None) -> EnvCfg:
+    """The one way to configure trials of a policy: TRIAL_ENV, then the policy's robot and action mapping from its
+    metadata (POLICY_ENV_FIELDS; keys it lacks keep EnvCfg's defaults), then the caller's dotted overrides.
+    fallrec-eval and the trainer's check (rl/check.py) both build their envs here."""
+    fields = {f: metadata[key] for key, f in POLICY_ENV_FIELDS.items() if key in metadata}
+    return env_cfg_from_overrides({**TRIAL_ENV, **fields, **(overrides or {})})
 
 
 def env_cfg_from_overrides(overrides: dict[str, Any]) -> EnvCfg:

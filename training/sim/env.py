@@ -332,7 +332,7 @@ class FallRecoveryEnv(VecEnv):
         """Robots that stood during this episode and are back below the training cut (TerminationCfg): failed
         (the paper's success means standing *without subsequently falling*), so the episode ends there, terminal
         (no bootstrap). Why: left to lie out a 6 s episode, fallen robots fill the batch with samples in which no
-        action matters, and PPO drifts a standing policy to the ground (docs/training.md, "The learner:
+        action matters, and PPO drifts a standing policy to the ground (docs/history.md, "The learner:
         why PPO dropped standing robots")."""
         self.has_stood |= self.standing(s)
         t = self.cfg.termination

@@ -1,0 +1,118 @@
+"""The trainer's check (rl/check.py): outcome accounting, identical trials at every check, recipe end rules on it,
+and a recipe run that ends a phase on a plateau of checks and resumes with its checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from rich.console import Console
+from test_recipe import crash_at_step, probe_env, small_recipe
+from test_train import tb_scalars
+
+from fallrec.training.rl import check as check_mod
+from fallrec.training.rl.check import Check, CheckCfg
+from fallrec.training.rl.policy_io import read_checkpoint
+from fallrec.training.rl.recipe import EndCondition, Phase, PhaseProgress, RecipeError, recipe_from_dict
+from fallrec.training.rl.trainer import run_recipe
+from fallrec.training.sim.trials import TrialRecord
+
+# A real trial env, kept small: 8 poses per posture in the bank, no randomization.
+SMALL_ENV = {"resets.bank_size_per_posture": 8, "randomization.enabled": False}
+METADATA = {"robot": "biped10", "action_scale": 0.5, "action_mode": "default_offset", "action_clip": 100.0}
+
+
+def zero_policy(obs: torch.Tensor):
+    """Joint targets at the default pose: a fallen robot stays down."""
+    return (torch.zeros(obs.shape[0], 10),)
+
+
+def test_a_check_counts_each_outcome_by_the_one_success_rule(monkeypatch):
+    crit_height, dt = 0.30, 0.02
+    # four trials, five steps: never stands / stands and stays / stands then falls / stands, then unstable
+    h = np.array([[0.10, 0.10, 0.10, 0.10, 0.10],
+                  [0.10, 0.32, 0.33, 0.33, 0.33],
+                  [0.10, 0.32, 0.33, 0.10, 0.10],
+                  [0.10, 0.32, 0.33, 0.33, 0.33]], np.float32)
+    valid = np.ones_like(h, bool)
+    valid[3, 3:] = False
+    record = TrialRecord(h, np.ones_like(h), valid, dt)
+    monkeypatch.setattr(check_mod, "run_trials", lambda env, act, n, steps: record)
+    check = Check(CheckCfg(trials=4, seconds=0.1, env=SMALL_ENV), METADATA, nthread=1)
+    try:
+        assert check._env().criteria.stand_base_height <= crit_height
+        result = check.run(zero_policy, iteration=7)
+    finally:
+        check.close()
+    assert (result.iteration, result.success, result.never_stood, result.fell_after_standing,
+            result.unstable) == (7, 0.25, 0.25, 0.25, 0.25)
+    assert "25.0 % of 4 trials" in result.line(4)
+
+
+def test_every_check_meets_the_same_trials():
+    check = Check(CheckCfg(trials=4, seconds=0.1, env=SMALL_ENV | {"randomization.enabled": True}), METADATA, 1)
+    starts = []
+    try:
+        for _ in range(2):
+            result = check.run(zero_policy, iteration=0)
+            starts.append(check.env.snapshot.base_height.copy())
+            assert result.success == 0.0 and result.never_stood == 1.0
+            check.env.rng.random(5)  # training-like use of the env between checks changes nothing
+    finally:
+        check.close()
+    np.testing.assert_array_equal(starts[0], starts[1])
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"check": {"every": 0}}, "every must be a positive integer"),
+    ({"check": {"trials": 2}}, "trials must be an integer >= 4"),
+    ({"check": {"period": 5}}, "takes env, every, seconds, seed, trials"),
+    ({"check": {"env": {"terrain.nope": 1}}}, "no field 'terrain.nope'"),
+    ({"end_when": {"check_success": 0.5}}, "needs the recipe's `check"),
+    ({"check": {}, "end_when": {"check_success": 0.5, "unassisted_success": 0.5}}, "end_when takes one of"),
+    ({"check": {}, "end_when": {"check_plateau": 0}}, "check_plateau must be a positive integer"),
+    ({"check": {}, "end_when": {"check_success": 1.5}}, "0 < check_success <= 1"),
+])
+def test_bad_checks_and_check_rules_are_refused(bad, message):
+    phase = {"name": "a", "iterations": 3, **({"end_when": bad["end_when"]} if "end_when" in bad else {})}
+    data = {"phases": [phase], **({"check": bad["check"]} if "check" in bad else {})}
+    with pytest.raises(RecipeError, match=message):
+        recipe_from_dict(data, "bad")
+
+
+def test_a_phase_ends_at_a_check_above_its_level_or_on_a_plateau_of_checks():
+    level = Phase("p", iterations=100, end_when=EndCondition(check_success=0.8, min_iterations=20))
+    progress = PhaseProgress("r", 0, "p", start_iteration=0)
+    checks = {10: 0.85, 20: 0.7, 30: 0.81}  # 10: before min_iterations
+    ended = [it for it in range(1, 40) if progress.advance(level, it, 0.0, checks.get(it))]
+    assert ended[0] == 30 and progress.checks == [[10, 0.85], [20, 0.7], [30, 0.81]]
+
+    plateau = Phase("p", iterations=100, end_when=EndCondition(check_plateau=2, min_gain=0.02))
+    progress = PhaseProgress("r", 0, "p", start_iteration=0)
+    # 10 best; 20 +0.05 new best; 30 +0.01 (< min_gain) stale 1; 40 new best; 50, 60 stale -> ends at 60
+    checks = {10: 0.50, 20: 0.55, 30: 0.56, 40: 0.60, 50: 0.61, 60: 0.40}
+    ended = [it for it in range(1, 70) if progress.advance(plateau, it, None, checks.get(it))]
+    assert ended[0] == 60 and progress.stale == 2
+
+
+def test_a_recipe_phase_ends_on_a_plateau_of_checks_and_resumes_with_them(tmp_path):
+    """The fake task's tiny policy never gets a real robot up: every check is 0 %, so the plateau rule (no gain in
+    2 checks) ends phase 1 at its third check, also across a kill between checks."""
+    data = small_recipe({"name": "first", "num_envs": 8, "iterations": 30, "end_when": {"check_plateau": 2}},
+                        {"name": "second", "num_envs": 8, "iterations": 1})
+    data["check"] = {"every": 2, "trials": 4, "seconds": 0.1, "env": dict(SMALL_ENV)}
+    recipe = recipe_from_dict(data, "small")
+    with pytest.raises(RuntimeError, match="power cut"):
+        run_recipe(recipe, tmp_path, env_factory=crash_at_step(8 * 5 + 3),  # inside iteration 6
+                   console=Console(record=True), progress=False)
+    saved = read_checkpoint(tmp_path / "checkpoints" / "latest.pt", "fallrec-train")["recipe_phase"]
+    assert saved["checks"] == [[2, 0.0], [4, 0.0]] and saved["stale"] == 1 and not saved["done"]
+    console = Console(record=True, width=400)
+    run_recipe(recipe, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
+    text = console.export_text()
+    assert "check at it 6: 0.0 % of 4 trials" in text and "check at it 8" not in text
+    lines = [x for x in text.splitlines() if x.startswith("it ")]
+    assert [int(x.split()[1]) for x in lines] == [5, 6, 7]  # phase 1 ends at 6, phase 2 runs one iteration
+    scalars = tb_scalars(tmp_path)
+    assert [s for s, _ in scalars["Check/success"]] == [2, 4, 6]
+    assert all(t > 0 for _, t in scalars["Perf/check_time"])
