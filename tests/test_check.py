@@ -93,6 +93,12 @@ def test_a_phase_ends_at_a_check_above_its_level_or_on_a_plateau_of_checks():
     checks = {10: 0.50, 20: 0.55, 30: 0.56, 40: 0.60, 50: 0.61, 60: 0.40}
     ended = [it for it in range(1, 70) if progress.advance(plateau, it, None, checks.get(it))]
     assert ended[0] == 60 and progress.stale == 2
+    # checks before min_iterations set the best but do not count toward the plateau
+    late = Phase("p", iterations=100, end_when=EndCondition(check_plateau=2, min_iterations=35))
+    progress = PhaseProgress("r", 0, "p", start_iteration=0)
+    checks = {10: 0.50, 20: 0.40, 30: 0.45, 40: 0.45, 50: 0.45}
+    ended = [it for it in range(1, 70) if progress.advance(late, it, None, checks.get(it))]
+    assert ended[0] == 50
 
 
 def test_a_recipe_phase_ends_on_a_plateau_of_checks_and_resumes_with_them(tmp_path):
@@ -116,3 +122,19 @@ def test_a_recipe_phase_ends_on_a_plateau_of_checks_and_resumes_with_them(tmp_pa
     scalars = tb_scalars(tmp_path)
     assert [s for s, _ in scalars["Check/success"]] == [2, 4, 6]
     assert all(t > 0 for _, t in scalars["Perf/check_time"])
+
+
+def test_a_check_observes_only_the_run_trains_the_same_without_it(tmp_path):
+    """Checks run on their own env and leave the run's random streams alone: the same recipe with and without
+    them ends with the same networks."""
+    phases = ({"name": "first", "num_envs": 8, "iterations": 4},)
+    plain = recipe_from_dict(small_recipe(*phases), "small")
+    checked = recipe_from_dict({**small_recipe(*phases), "check": {"every": 2, "trials": 4, "seconds": 0.1,
+                                                                    "env": dict(SMALL_ENV)}}, "small")
+    states = []
+    for recipe, out in ((plain, tmp_path / "plain"), (checked, tmp_path / "checked")):
+        run_recipe(recipe, out, env_factory=probe_env, console=Console(record=True), progress=False)
+        states.append(read_checkpoint(out / "checkpoints" / "latest.pt", "fallrec-train")["alg"]["actor_state_dict"])
+    assert "Check/success" in tb_scalars(tmp_path / "checked") and "Check/success" not in tb_scalars(tmp_path / "plain")
+    for name, tensor in states[0].items():
+        torch.testing.assert_close(states[1][name], tensor, rtol=0, atol=0, msg=name)

@@ -168,7 +168,8 @@ class PhaseProgress:
         if check_success is not None:
             best = max((s for _, s in self.checks), default=None)
             gained = best is None or check_success >= best + (cond.min_gain if cond is not None else 0.0)
-            self.stale = 0 if gained else self.stale + 1
+            counts = cond is not None and ran >= cond.min_iterations  # a plateau is counted from min_iterations
+            self.stale = 0 if gained else self.stale + counts
             self.checks.append([iteration, check_success])
         if cond is not None and ran >= cond.min_iterations:
             if cond.unassisted_success is not None:

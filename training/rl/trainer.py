@@ -503,7 +503,9 @@ class Trainer:
             return None
         result = None
         if self.dist.is_main:
-            result = self.check.run(DeterministicPolicy.from_actor(self.alg.actor), self.iteration)
+            with torch.random.fork_rng(devices=[]):  # building the copy draws initial weights: not from the run's
+                policy = DeterministicPolicy.from_actor(self.alg.actor)  # stream, which stays as without checks
+            result = self.check.run(policy, self.iteration)
         if self.dist.enabled:
             shared = [result]
             dist.broadcast_object_list(shared, src=0)
