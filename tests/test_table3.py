@@ -88,3 +88,42 @@ def test_rows_and_budgets_are_checked_before_training(tmp_path):
     with pytest.raises(ValueError, match="less than one iteration"):
         table3.run(cfg, fake_env_factory, Console(quiet=True), progress=False)
     assert table3.main(["--budget-samples", "100", "--rows", "nope", "--out", str(tmp_path)]) == 2
+
+
+def test_a_cloning_recipe_records_once_per_recording_env_and_host_starts_fresh(tmp_path, monkeypatch):
+    """With a recipe that clones the planner, rows whose recording envs agree (ours, experts2) share one recording;
+    each fits its own clone; HoST's env cannot be recorded, so its row trains from fresh networks and says so."""
+    from test_bc import synthetic_dataset
+
+    from fallrec.training.rl import bc
+
+    recipe = tmp_path / "tinybc.toml"
+    recipe.write_text(TINY.read_text() + "\n[warm_start]\nrobots = 8\nseconds = 1.0\nepochs = 1\n")
+    recorded = []
+
+    def record(preset, robots, seconds, seed, hold_s, log=None):  # the planner's get-ups: synthetic here
+        recorded.append(preset.name)
+        return synthetic_dataset(preset, getups=robots)
+
+    monkeypatch.setattr(bc, "record_dataset", record)
+    cfg = table3.Table3Cfg(budget_samples=BUDGET, recipe=str(recipe), rows=("ours", "experts2", "host"),
+                           out=tmp_path / "runs", report_dir=tmp_path / "report", torch_compile=False,
+                           evaluate=False)
+    table3.run(cfg, fake_env_factory, Console(quiet=True), progress=False)
+    assert recorded == ["tinybc:first@cpu"]  # once, for ours and experts2
+    budget = tmp_path / "runs" / str(BUDGET)
+    assert len(list((budget / "getups").glob("*.npz"))) == 1
+    for row in ("ours", "experts2"):
+        clone = read_checkpoint(budget / row / "warm_start" / "bc.pt", "fallrec-train")
+        assert clone["warm_start"]["method"] == "behaviour_cloning"
+        latest = read_checkpoint(budget / row / "checkpoints" / "latest.pt", "fallrec-train")
+        assert latest["warm_start"] == clone["warm_start"]
+    host = json.loads((budget / "host" / table3.STATUS_FILE).read_text())
+    assert host["state"] == "finished" and host["warm_start"].startswith("fresh networks: preset")
+    assert not (budget / "host" / "warm_start").exists()
+    assert json.loads((budget / "host" / "config.json").read_text())["recipe"]["warm_start"] is None
+    md = table3.summary_markdown({"budget_samples": BUDGET, "recipe": str(recipe), "base": "cpu", "runs": "r",
+                                  "trials": 0, "eval_seed": 0,
+                                  "rows": [{**table3.row_facts(cfg, r, True), "success": None, "vs_ours": None}
+                                           for r in table3.table_rows("cpu", cfg.rows)]})
+    assert "- ours: a clone of the planner's get-ups" in md and "- host: fresh networks" in md

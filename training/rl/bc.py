@@ -92,6 +92,23 @@ def recording_env_cfg(preset: Preset, nthread: int = 2) -> EnvCfg:
     return cfg
 
 
+def clone_refusal(preset: Preset) -> str | None:
+    """Why the planner's get-ups cannot be recorded for `preset` (the recording env refuses it), or None."""
+    try:
+        recording_env_cfg(preset)
+    except BCError as err:
+        return str(err)
+    return None
+
+
+def recording_key(preset: Preset, robots: int, seconds: float, seed: int, hold_s: float) -> str:
+    """What a recording depends on, as a short hash: two presets with one key record the same get-ups (their
+    recording envs agree), so a campaign of several presets records once per key (table3.py)."""
+    identity = {"env": env_identity(recording_env_cfg(preset)), "robots": robots, "seconds": seconds, "seed": seed,
+                "hold_s": hold_s}
+    return hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def env_identity(cfg: EnvCfg) -> dict[str, Any]:
     """What a dataset's data depends on in its env config (the thread count does not change it)."""
     return {k: v for k, v in dataclasses.asdict(cfg).items() if k != "nthread"}

@@ -24,6 +24,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as fallrec-train (train.py): before torch loads libgomp
 
 import argparse  # noqa: E402
+import dataclasses
 import html
 import json
 import shutil
@@ -114,12 +115,43 @@ def row_recipe(cfg: Table3Cfg, row: Row) -> Recipe:
     campaign's recipe on the row's preset with the budget."""
     saved = _read_json(cfg.run_dir(row) / "config.json").get("recipe")
     if saved is None:
-        return load_recipe(cfg.recipe).with_base(preset=row.preset, max_samples=cfg.budget_samples)
+        recipe = load_recipe(cfg.recipe).with_base(preset=row.preset, max_samples=cfg.budget_samples)
+        if recipe.warm_start is not None and warm_start_refusal(recipe) is not None:
+            recipe = dataclasses.replace(recipe, warm_start=None)  # HoST: its own method, from fresh networks
+        return recipe
     recipe = recipe_from_dict(saved, saved["name"])
     if (recipe.preset, recipe.max_samples) != (row.preset, cfg.budget_samples):
         raise ValueError(f"{cfg.run_dir(row)} trains {recipe.preset} to {recipe.max_samples} samples, not "
                          f"{row.preset} to {cfg.budget_samples}")
     return recipe
+
+
+def warm_start_refusal(recipe: Recipe) -> str | None:
+    """Why a row's preset cannot start from a clone of the planner (bc.clone_refusal), or None."""
+    from fallrec.training.rl import bc  # the planner loads only for campaigns whose recipe clones
+
+    return bc.clone_refusal(recipe.phase_preset(0))
+
+
+def share_recording(cfg: Table3Cfg, recipe: Recipe, run: Path, console: Console) -> None:
+    """Rows whose recording envs agree (bc.recording_key) clone the same planner get-ups: record them once into
+    <budget>/getups/<key>.npz and put a copy where the row's recipe run looks for its recording
+    (<run>/warm_start/getups.npz, trainer.recipe_warm_start), which then only fits the row's clone."""
+    from fallrec.training.rl import bc
+
+    target = run / "warm_start" / "getups.npz"
+    if recipe.warm_start is None or target.is_file() or (run / "warm_start" / "bc.pt").is_file():
+        return
+    ws, preset = recipe.warm_start, recipe.phase_preset(0)
+    shared = cfg.budget_dir / "getups" / f"{bc.recording_key(preset, ws.robots, ws.seconds, cfg.seed, ws.hold_s)}.npz"
+    if not shared.is_file():
+        shared.parent.mkdir(parents=True, exist_ok=True)
+        console.print(f"table3: recording {ws.robots} planner get-ups for the rows of this recording env -> {shared}")
+        bc.record_dataset(preset, ws.robots, ws.seconds, cfg.seed, ws.hold_s, log=console.print).save(shared)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp")
+    shutil.copyfile(shared, tmp)
+    os.replace(tmp, target)
 
 
 def first_iteration_samples(recipe: Recipe) -> int:
@@ -136,13 +168,15 @@ def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console,
     recipe = row_recipe(cfg, row)
     run.mkdir(parents=True, exist_ok=True)
     status.update(row=row.name, preset=row.preset, recipe=recipe.name, budget_samples=cfg.budget_samples,
-                  state="running", error=None)
+                  state="running", error=None, warm_start=_warm_start_note(cfg, recipe))
     sessions = status.setdefault("sessions", [])
     _write_json(run / STATUS_FILE, status)
     console.print(f"[bold]table3[/bold]: {row.name} ({row.preset}), recipe {recipe.name}, budget "
                   f"{cfg.budget_samples} samples, out {run}")
     start, cpu_start = time.perf_counter(), time.process_time()
     try:
+        if not (run / "config.json").is_file():
+            share_recording(cfg, recipe, run, console)
         run_recipe(recipe, run, cfg.seed, cfg.device, resume=(run / "config.json").is_file(),
                    env_factory=env_factory, console=console, progress=progress, torch_compile=cfg.torch_compile)
         status.update(state="finished")
@@ -155,6 +189,15 @@ def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console,
     return status["state"] == "finished"
 
 
+def _warm_start_note(cfg: Table3Cfg, recipe: Recipe) -> str | None:
+    """What a row started from, when the campaign's recipe clones the planner (None when it does not)."""
+    if load_recipe(cfg.recipe).warm_start is None:
+        return None
+    if recipe.warm_start is not None:
+        return "a clone of the planner's get-ups"
+    return f"fresh networks: {warm_start_refusal(load_recipe(cfg.recipe).with_base(preset=recipe.preset))}"
+
+
 def row_facts(cfg: Table3Cfg, row: Row, selected: bool) -> dict:
     """What the report says about a row's training: samples, iterations, time, actor size, or why it is missing."""
     run = cfg.run_dir(row)
@@ -164,7 +207,8 @@ def row_facts(cfg: Table3Cfg, row: Row, selected: bool) -> dict:
     facts = {"row": row.name, "preset": row.preset, "section": row.section, "description": row.description,
              "run": str(run), "samples": ckpt.get("total_samples"), "iterations": ckpt.get("iteration"),
              "train_wall_s": sum(s["wall_s"] for s in status.get("sessions", [])),
-             "train_cpu_s": sum(s["cpu_s"] for s in status.get("sessions", []))}
+             "train_cpu_s": sum(s["cpu_s"] for s in status.get("sessions", [])),
+             "warm_start": status.get("warm_start")}
     trained = status.get("state") == "finished" and (run / "policy.pt").is_file()
     if trained:
         recipe = row_recipe(cfg, row)
@@ -248,6 +292,10 @@ def summary_markdown(doc: dict) -> str:
              "name each row by its policy's preset, `<recipe>:<phase>@<row preset>`.", "",
              "| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
+    starts = [f"- {r['row']}: {r['warm_start']}" for r in doc["rows"] if r.get("warm_start")]
+    if starts:
+        lines += ["", "The recipe starts from a clone of the planner's get-ups (recorded once per recording env); "
+                  "what each row started from:", "", *starts]
     return "\n".join(lines) + "\n"
 
 
