@@ -117,6 +117,7 @@ def test_a_recipe_phase_ends_on_a_plateau_of_checks_and_resumes_with_them(tmp_pa
     run_recipe(recipe, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
     text = console.export_text()
     assert "check at it 6: 0.0 % of 4 trials" in text and "check at it 8" not in text
+    assert "phase first: best 0.0 %, 2 of 2 checks without a gain" in text
     lines = [x for x in text.splitlines() if x.startswith("it ")]
     assert [int(x.split()[1]) for x in lines] == [5, 6, 7]  # phase 1 ends at 6, phase 2 runs one iteration
     scalars = tb_scalars(tmp_path)

@@ -517,7 +517,13 @@ class Trainer:
             for key in ("success", "never_stood", "fell_after_standing", "unstable"):
                 self.writer.add_scalar(f"Check/{key}", getattr(result, key), self.iteration)
             self.writer.add_scalar("Perf/check_time", result.seconds, self.iteration)
-        return result.line(self.check.cfg.trials)
+        line = result.line(self.check.cfg.trials)
+        cond = self.recipe.phases[self.phase.index].end_when if self.phase is not None else None
+        if cond is not None and cond.check_plateau is not None:  # how close the phase is to its end
+            best = max(s for _, s in self.phase.checks)
+            line += (f" | phase {self.phase.name}: best {100 * best:.1f} %, {self.phase.stale} of "
+                     f"{cond.check_plateau} checks without a gain")
+        return line
 
     def close(self) -> None:
         if self.check is not None:
