@@ -87,23 +87,20 @@ def test_a_phase_ends_at_a_check_above_its_level_or_on_a_plateau_of_checks():
     ended = [it for it in range(1, 40) if progress.advance(level, it, 0.0, checks.get(it))]
     assert ended[0] == 30 and progress.checks == [[10, 0.85], [20, 0.7], [30, 0.81]]
 
-    plateau = Phase("p", iterations=100, end_when=EndCondition(check_plateau=2, min_gain=0.02))
+    plateau = Phase("p", iterations=200, end_when=EndCondition(check_plateau=2, min_gain=0.02, min_iterations=15))
     progress = PhaseProgress("r", 0, "p", start_iteration=0)
-    # 10 best; 20 +0.05 new best; 30 +0.01 (< min_gain) stale 1; 40 new best; 50, 60 stale -> ends at 60
-    checks = {10: 0.50, 20: 0.55, 30: 0.56, 40: 0.60, 50: 0.61, 60: 0.40}
-    ended = [it for it in range(1, 70) if progress.advance(plateau, it, None, checks.get(it))]
-    assert ended[0] == 60 and progress.stale == 2
-    # checks before min_iterations set the best but do not count toward the plateau
-    late = Phase("p", iterations=100, end_when=EndCondition(check_plateau=2, min_iterations=35))
-    progress = PhaseProgress("r", 0, "p", start_iteration=0)
-    checks = {10: 0.50, 20: 0.40, 30: 0.45, 40: 0.45, 50: 0.45}
-    ended = [it for it in range(1, 70) if progress.advance(late, it, None, checks.get(it))]
-    assert ended[0] == 50
+    # 10 is before min_iterations. Windows of 2 over 20..: (20, 30) vs nothing yet; at 50: mean(40, 50) 0.60 vs
+    # mean(20, 30) 0.50, +0.10; at 60: mean(50, 60) 0.605 vs mean(30, 40) 0.55, +0.055; at 70: mean(60, 70) 0.61
+    # vs mean(40, 50) 0.60, +0.01 < 0.02 -> ends at 70, although check 70 is the best single one
+    checks = {10: 0.90, 20: 0.45, 30: 0.55, 40: 0.55, 50: 0.65, 60: 0.56, 70: 0.66}
+    ended = [it for it in range(1, 90) if progress.advance(plateau, it, None, checks.get(it))]
+    assert ended[0] == 70 and progress.window_gain(plateau.end_when) == pytest.approx(0.01)
+    assert PhaseProgress.from_state({**progress.state_dict(), "stale": 3}).checks == progress.checks  # old field
 
 
 def test_a_recipe_phase_ends_on_a_plateau_of_checks_and_resumes_with_them(tmp_path):
-    """The fake task's tiny policy never gets a real robot up: every check is 0 %, so the plateau rule (no gain in
-    2 checks) ends phase 1 at its third check, also across a kill between checks."""
+    """The fake task's tiny policy never gets a real robot up: every check is 0 %, so the plateau rule (windows of
+    2 checks, no gain) ends phase 1 at its fourth check, also across a kill between checks."""
     data = small_recipe({"name": "first", "num_envs": 8, "iterations": 30, "end_when": {"check_plateau": 2}},
                         {"name": "second", "num_envs": 8, "iterations": 1})
     data["check"] = {"every": 2, "trials": 4, "seconds": 0.1, "env": dict(SMALL_ENV)}
@@ -112,16 +109,17 @@ def test_a_recipe_phase_ends_on_a_plateau_of_checks_and_resumes_with_them(tmp_pa
         run_recipe(recipe, tmp_path, env_factory=crash_at_step(8 * 5 + 3),  # inside iteration 6
                    console=Console(record=True), progress=False)
     saved = read_checkpoint(tmp_path / "checkpoints" / "latest.pt", "fallrec-train")["recipe_phase"]
-    assert saved["checks"] == [[2, 0.0], [4, 0.0]] and saved["stale"] == 1 and not saved["done"]
+    assert saved["checks"] == [[2, 0.0], [4, 0.0]] and not saved["done"]
     console = Console(record=True, width=400)
     run_recipe(recipe, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
     text = console.export_text()
-    assert "check at it 6: 0.0 % of 4 trials" in text and "check at it 8" not in text
-    assert "phase first: best 0.0 %, 2 of 2 checks without a gain" in text
+    assert "check at it 8: 0.0 % of 4 trials" in text and "check at it 10" not in text
+    assert "phase first: plateau rule from 4 checks" in text
+    assert "phase first: last 2 checks +0.0 points over the 2 before (ends below +1)" in text
     lines = [x for x in text.splitlines() if x.startswith("it ")]
-    assert [int(x.split()[1]) for x in lines] == [5, 6, 7]  # phase 1 ends at 6, phase 2 runs one iteration
+    assert [int(x.split()[1]) for x in lines] == [5, 6, 7, 8, 9]  # phase 1 ends at 8, phase 2 runs one
     scalars = tb_scalars(tmp_path)
-    assert [s for s, _ in scalars["Check/success"]] == [2, 4, 6]
+    assert [s for s, _ in scalars["Check/success"]] == [2, 4, 6, 8]
     assert all(t > 0 for _, t in scalars["Perf/check_time"])
 
 

@@ -249,7 +249,7 @@ def test_resume_between_phases_and_inside_one(tmp_path):
     inside = read_checkpoint(tmp_path / "checkpoints" / "latest.pt", "fallrec-train")
     assert inside["iteration"] == 6 and inside["recipe_phase"] == {
         "recipe": "small", "index": 1, "name": "second", "start_iteration": 3, "held": 0, "done": False,
-        "budget_spent": False, "checks": [], "stale": 0}
+        "budget_spent": False, "checks": []}
     assert len(inside["episode_stats"]["unassisted"]) > 0
     crash["steps"] = None
     console = Console(record=True, width=400)
@@ -316,10 +316,10 @@ def test_a_revision_may_change_what_has_not_run_and_nothing_that_has():
         check_revision(old, revised(p0={"num_envs": 16}), _progress(0, 0), 4)
     with pytest.raises(RecipeError, match="would end at iteration 4, the run is at 4"):
         check_revision(old, revised(p0={"iterations": 4}), _progress(0, 0), 4)
-    # phase 1 done: it may not change at all; phase 2 has not begun
-    check_revision(old, revised(p1={"stages": ["polish"]}), _progress(0, 0, done=True), 10)
-    with pytest.raises(RecipeError, match="phase 1 \\(first\\) already ran"):
-        check_revision(old, revised(p0={"iterations": 12}), _progress(0, 0, done=True), 10)
+    # phase 1 done: its settings stay (its cap and rule may change, the record keeps the old); phase 2 is free
+    check_revision(old, revised(p0={"iterations": 12}, p1={"stages": ["polish"]}), _progress(0, 0, done=True), 10)
+    with pytest.raises(RecipeError, match="'first' has trained; its stages"):
+        check_revision(old, revised(p0={"stages": ["polish"]}), _progress(0, 0, done=True), 10)
     with pytest.raises(RecipeError, match="keeps the recipe's name"):
         check_revision(old, recipe_from_dict(base, "other"), _progress(0, 0), 4)
     with pytest.raises(RecipeError, match="`set` changed"):

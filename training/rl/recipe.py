@@ -59,8 +59,11 @@ class EndCondition:
 
     - `check_success`: the first check (rl/check.py: the mean policy, fixed unassisted trials) with at least this
       success ends the phase;
-    - `check_plateau`: the phase ends after this many checks in a row that did not beat the phase's best check by
-      at least `min_gain` (a plateau of what fallrec-eval measures);
+    - `check_plateau = k`: the phase ends at a check where the mean of its last k checks is not above the mean of
+      the k before them by `min_gain` (a plateau of what fallrec-eval measures; needs 2k checks, so a phase runs
+      at least 2k checks' iterations past min_iterations). Means over windows, not the best single check: one
+      check swings by several points (256 trials, and the policy moves between checkpoints), and the first checks
+      of a phase that trades one failure for another (polish) may sit above its next ones;
     - `unassisted_success`: Train/unassisted_success (the probe robots' success over their last 256 episodes,
       sampled actions) has been at least this for `hold_iterations` iterations in a row.
 
@@ -147,7 +150,7 @@ class Recipe:
 @dataclass
 class PhaseProgress:
     """Where a recipe run is; stored in every checkpoint. `held`: iterations in a row the probe rule held;
-    `checks`: the phase's checks as [iteration, success]; `stale`: checks in a row without a new best."""
+    `checks`: the phase's checks as [iteration, success]."""
 
     recipe: str
     index: int
@@ -157,7 +160,6 @@ class PhaseProgress:
     done: bool = False
     budget_spent: bool = False  # ended by the recipe's sample budget (no phase after it runs)
     checks: list = field(default_factory=list)
-    stale: int = 0
 
     def advance(self, phase: Phase, iteration: int, unassisted_success: float | None,
                 check_success: float | None = None) -> bool:
@@ -166,10 +168,6 @@ class PhaseProgress:
         cond = phase.end_when
         ran = iteration - self.start_iteration
         if check_success is not None:
-            best = max((s for _, s in self.checks), default=None)
-            gained = best is None or check_success >= best + (cond.min_gain if cond is not None else 0.0)
-            counts = cond is not None and ran >= cond.min_iterations  # a plateau is counted from min_iterations
-            self.stale = 0 if gained else self.stale + counts
             self.checks.append([iteration, check_success])
         if cond is not None and ran >= cond.min_iterations:
             if cond.unassisted_success is not None:
@@ -179,17 +177,28 @@ class PhaseProgress:
             if cond.check_success is not None and check_success is not None:
                 self.done |= check_success >= cond.check_success
             if cond.check_plateau is not None and check_success is not None:
-                self.done |= self.stale >= cond.check_plateau
+                gain = self.window_gain(cond)
+                self.done |= gain is not None and gain < cond.min_gain
         if iteration >= self.start_iteration + phase.iterations:
             self.done = True
         return self.done
+
+    def window_gain(self, cond: EndCondition) -> float | None:
+        """Mean of the last `check_plateau` checks minus the mean of the ones before them, over the checks from the
+        phase's min_iterations on; None before there are twice that many."""
+        k = cond.check_plateau
+        counted = [s for it, s in self.checks if it - self.start_iteration >= cond.min_iterations]
+        if k is None or len(counted) < 2 * k:
+            return None
+        return sum(counted[-k:]) / k - sum(counted[-2 * k:-k]) / k
 
     def state_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> PhaseProgress:
-        return cls(**state)
+        known = {f.name for f in dataclasses.fields(cls)}  # a checkpoint's fields this version no longer keeps
+        return cls(**{k: v for k, v in state.items() if k in known})  # (stale: the first plateau rule) drop out
 
 
 def _tuples(value: Any) -> Any:
@@ -223,8 +232,8 @@ def describe_end(cond: EndCondition) -> str:
     if cond.check_success is not None:
         return f"at the first check with success >= {cond.check_success:.0%}{after}"
     if cond.check_plateau is not None:
-        return (f"after {cond.check_plateau} checks in a row without a gain of {cond.min_gain:.0%} over the phase's "
-                f"best{after}")
+        return (f"once the mean of the last {cond.check_plateau} checks is not {100 * cond.min_gain:g} points above "
+                f"the {cond.check_plateau} before{after}")
     return (f"once unassisted success >= {cond.unassisted_success:.0%} for {cond.hold_iterations} "
             f"iterations{after}")
 
@@ -322,10 +331,11 @@ def recipe_from_dict(data: dict[str, Any], name: str) -> Recipe:
 
 def check_revision(old: Recipe, new: Recipe, progress: PhaseProgress, iteration: int) -> None:
     """Whether a run of `old` whose latest checkpoint is at `iteration`, in phase `progress`, may continue under
-    `new` (`fallrec-train --resume --recipe-update`): a revision of the same recipe that keeps what already ran.
-    Finished phases stay as they were; a phase in progress keeps its name, settings and robots (its cap, its end
-    rule and the recipe's check may change); later phases are free. RecipeError names what differs."""
-    phase_index = progress.index + 1 if progress.done else progress.index
+    `new` (`fallrec-train --resume --recipe-update`): a revision of the same recipe that keeps what already
+    trained. Every phase begun so far keeps its name, settings and robots; their caps and end rules may change
+    (config.json keeps the version they ran under), but the phase in progress may not end before `iteration`;
+    later phases are free. RecipeError names what differs."""
+    current = progress.index + 1 if progress.done else progress.index  # the phase the resume runs first
     where = f"recipe {new.name!r} cannot revise the run's"
     if new.name != old.name:
         raise RecipeError(f"{where} recipe {old.name!r}: a revision keeps the recipe's name (its phases' presets "
@@ -334,24 +344,19 @@ def check_revision(old: Recipe, new: Recipe, progress: PhaseProgress, iteration:
         if getattr(new, name) != getattr(old, name):
             raise RecipeError(f"{where}: `{name}` changed ({getattr(old, name)!r} -> {getattr(new, name)!r}); "
                               "the run was trained under the old one")
-    if len(new.phases) <= phase_index:
-        raise RecipeError(f"{where}: it has {len(new.phases)} phases, the run is in phase {phase_index + 1}")
-    for i in range(phase_index):
-        if new.phases[i] != old.phases[i]:
-            raise RecipeError(f"{where}: phase {i + 1} ({old.phases[i].name}) already ran and may not change")
-    if progress.done:
-        return
-    cur_old, cur_new = old.phases[phase_index], new.phases[phase_index]
-    if cur_new.name != cur_old.name:
-        raise RecipeError(f"{where}: the run is in phase {cur_old.name!r}, the revision's phase {phase_index + 1} "
-                          f"is {cur_new.name!r}")
-    if (preset_identity(new.phase_preset(phase_index)) != preset_identity(old.phase_preset(phase_index))
-            or new.phase_envs(phase_index) != old.phase_envs(phase_index)):
-        raise RecipeError(f"{where}: phase {cur_old.name!r} is running; its stages, `set` and robots may not "
-                          "change (only its cap and end rule)")
-    if progress.start_iteration + cur_new.iterations <= iteration:
-        raise RecipeError(f"{where}: phase {cur_old.name!r} would end at iteration "
-                          f"{progress.start_iteration + cur_new.iterations}, the run is at {iteration}")
+    if len(new.phases) <= current:
+        raise RecipeError(f"{where}: it has {len(new.phases)} phases, the run is in phase {current + 1}")
+    for i in range(progress.index + 1):  # begun: trained under these settings
+        if new.phases[i].name != old.phases[i].name:
+            raise RecipeError(f"{where}: phase {i + 1} is {old.phases[i].name!r} in the run, {new.phases[i].name!r} "
+                              "in the revision")
+        if (preset_identity(new.phase_preset(i)) != preset_identity(old.phase_preset(i))
+                or new.phase_envs(i) != old.phase_envs(i)):
+            raise RecipeError(f"{where}: phase {old.phases[i].name!r} has trained; its stages, `set` and robots "
+                              "may not change (only its cap and end rule)")
+    if not progress.done and progress.start_iteration + new.phases[current].iterations <= iteration:
+        raise RecipeError(f"{where}: phase {old.phases[current].name!r} would end at iteration "
+                          f"{progress.start_iteration + new.phases[current].iterations}, the run is at {iteration}")
 
 
 def _network_shape(preset: Preset) -> dict[str, Any]:

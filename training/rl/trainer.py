@@ -520,9 +520,11 @@ class Trainer:
         line = result.line(self.check.cfg.trials)
         cond = self.recipe.phases[self.phase.index].end_when if self.phase is not None else None
         if cond is not None and cond.check_plateau is not None:  # how close the phase is to its end
-            best = max(s for _, s in self.phase.checks)
-            line += (f" | phase {self.phase.name}: best {100 * best:.1f} %, {self.phase.stale} of "
-                     f"{cond.check_plateau} checks without a gain")
+            gain = self.phase.window_gain(cond)
+            k = cond.check_plateau
+            line += (f" | phase {self.phase.name}: " + (f"last {k} checks {100 * gain:+.1f} points over the {k} "
+                     f"before (ends below {100 * cond.min_gain:+g})" if gain is not None else
+                     f"plateau rule from {2 * k} checks"))
         return line
 
     def close(self) -> None:
