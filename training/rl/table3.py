@@ -191,11 +191,12 @@ def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console,
 
 def _warm_start_note(cfg: Table3Cfg, recipe: Recipe) -> str | None:
     """What a row started from, when the campaign's recipe clones the planner (None when it does not)."""
-    if load_recipe(cfg.recipe).warm_start is None:
+    campaign = load_recipe(cfg.recipe)
+    if campaign.warm_start is None:
         return None
     if recipe.warm_start is not None:
         return "a clone of the planner's get-ups"
-    return f"fresh networks: {warm_start_refusal(load_recipe(cfg.recipe).with_base(preset=recipe.preset))}"
+    return f"fresh networks: {warm_start_refusal(campaign.with_base(preset=recipe.preset))}"
 
 
 def row_facts(cfg: Table3Cfg, row: Row, selected: bool) -> dict:
