@@ -137,3 +137,38 @@ def test_a_check_observes_only_the_run_trains_the_same_without_it(tmp_path):
     assert "Check/success" in tb_scalars(tmp_path / "checked") and "Check/success" not in tb_scalars(tmp_path / "plain")
     for name, tensor in states[0].items():
         torch.testing.assert_close(states[1][name], tensor, rtol=0, atol=0, msg=name)
+
+
+def test_a_preset_runs_check_is_kept_in_its_config_and_resumed_with_it(tmp_path):
+    """--check-every turns the check on; --check-trials alone is refused (it sized nothing before); the check a
+    preset run was started with is written to config.json and comes back on --resume, where a flag may change it."""
+    from fake_env import fake_env_factory
+    from test_train import tiny_preset
+
+    from fallrec.training.rl.train import build_parser, preset_check
+    from fallrec.training.rl.trainer import Trainer
+
+    def args(*flags):
+        return build_parser().parse_args(["--out", str(tmp_path), *flags])
+
+    with pytest.raises(ValueError, match="pass --check-every K too"):
+        preset_check(args("--check-trials", "64"))
+    assert preset_check(args()) is None
+    with pytest.raises(ValueError, match="trials must be an integer >= 4"):
+        preset_check(args("--check-every", "5", "--check-trials", "2"))
+    started = preset_check(args("--check-every", "50", "--check-trials", "32"))
+    assert (started.every, started.trials) == (50, 32)
+    Trainer(tiny_preset(), tmp_path, 8, 0, env_factory=fake_env_factory, export_on_finish=False,
+            check=started).learn(1)
+    assert preset_check(args("--resume")) == started
+    assert preset_check(args("--resume", "--check-trials", "64")) == CheckCfg(every=50, trials=64)
+    assert preset_check(args("--check-every", "7")) == CheckCfg(every=7)  # a new run reads no config
+
+
+@pytest.mark.parametrize("flags", [["--check-trials", "64"], ["--check-every", "10"]])
+def test_a_recipe_refuses_the_check_flags(tmp_path, capsys, flags):
+    from fallrec.training.rl.train import main
+
+    assert main(["--recipe", "default", "--out", str(tmp_path), *flags]) == 2
+    assert f"{flags[0]}: a recipe sets every phase's settings" in capsys.readouterr().out
+    assert not (tmp_path / "config.json").exists()

@@ -19,6 +19,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
+import dataclasses
 import json
 import sys
 from collections.abc import Callable
@@ -111,8 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="a preset or stage run: every K iterations run the mean policy on --check-trials fixed "
                              "unassisted trials (rl/check.py; TensorBoard Check/success); a recipe sets its own "
                              "`check`")
-    parser.add_argument("--check-trials", type=int, default=CheckCfg.trials, metavar="N",
-                        help=f"trials per check (default {CheckCfg.trials})")
+    parser.add_argument("--check-trials", type=int, default=None, metavar="N",
+                        help=f"trials per check (default {CheckCfg.trials}); a resumed run keeps its check unless "
+                             "these flags change it")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                         help="torch.compile the update's actor and critic (AlgoCfg.torch_compile), default on: ~25%% "
                              "faster updates; the first run on a machine compiles ~1 min (cached after); eager if it "
@@ -191,7 +193,8 @@ def _recipe_run(args: argparse.Namespace) -> Recipe | None:
     check_recipe_start(args.init_from, args.resume)  # here too: a bad start is one line, before torch starts
     given = [flag for flag, value in (("--stage", args.stage), ("--iterations", args.iterations),
                                       ("--num-envs", args.num_envs), ("--overlap", args.overlap),
-                                      ("--set", args.overrides), ("--check-every", args.check_every)) if value]
+                                      ("--set", args.overrides), ("--check-every", args.check_every),
+                                      ("--check-trials", args.check_trials)) if value]
     if given:
         raise ValueError(f"{', '.join(given)}: a recipe sets every phase's settings and length (recipe "
                          f"{recipe.name!r}); edit or copy its .toml, or train a --preset instead")
@@ -264,10 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     preset.algo.torch_compile = args.compile
     try:
-        check = None
-        if args.check_every is not None:
-            check = CheckCfg(every=args.check_every, trials=args.check_trials)
-            check.validate("--check-every/--check-trials")
+        check = preset_check(args)
     except ValueError as err:
         console.print(f"[red]error:[/red] {err}")
         return 2
@@ -283,6 +283,25 @@ def main(argv: list[str] | None = None) -> int:
         trainer.close()
 
     return _train(args, distributed, console, start)
+
+
+def preset_check(args: argparse.Namespace) -> CheckCfg | None:
+    """The check of a preset or stage run: --check-every/--check-trials, on top of the check a resumed run was
+    started with (config.json `check`; a check only observes, so a resume may change it)."""
+    saved = None
+    config_path = Path(args.out) / "config.json"
+    if args.resume and config_path.is_file():
+        saved = json.loads(config_path.read_text()).get("check")
+    if saved is None and args.check_every is None:
+        if args.check_trials is not None:
+            raise ValueError("--check-trials sizes the check that --check-every turns on: pass --check-every K too")
+        return None
+    check = CheckCfg(**saved) if saved is not None else CheckCfg(every=args.check_every)
+    changes = {key: value for key, value in (("every", args.check_every), ("trials", args.check_trials))
+               if value is not None}
+    check = dataclasses.replace(check, **changes)
+    check.validate("--check-every/--check-trials")
+    return check
 
 
 def _check_iterations(args: argparse.Namespace, iterations: int) -> None:

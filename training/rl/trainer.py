@@ -267,6 +267,8 @@ class Trainer:
             data["init_from"] = self.init_from
         if self.warm_start is not None:
             data["warm_start"] = self.warm_start
+        if self.check is not None and self.recipe is None:  # a recipe's check is in its recipe
+            data["check"] = dataclasses.asdict(self.check.cfg)
         if self.recipe is not None:
             data["recipe"] = self.recipe.to_dict()
             if self.recipe_revisions:
