@@ -163,9 +163,22 @@ def test_a_preset_runs_check_is_kept_in_its_config_and_resumed_with_it(tmp_path)
     assert preset_check(args("--resume")) == started
     assert preset_check(args("--resume", "--check-trials", "64")) == CheckCfg(every=50, trials=64)
     assert preset_check(args("--check-every", "7")) == CheckCfg(every=7)  # a new run reads no config
+    with pytest.raises(ValueError, match="pass --check-every K too"):
+        preset_check(args("--check-set", "terrain.slope_fraction=1.0"))
+    with pytest.raises(ValueError, match="no field 'terrain.nope'"):
+        preset_check(args("--resume", "--check-set", "terrain.nope=1"))
+    sloped = preset_check(args("--resume", "--check-set", "terrain.slope_fraction=1.0",
+                               "--check-set", "terrain.slope_deg=(15.0, 15.0)"))
+    assert sloped.every == 50 and sloped.env == {"terrain.slope_fraction": 1.0, "terrain.slope_deg": (15.0, 15.0)}
+    Trainer(tiny_preset(), tmp_path, 8, 0, resume=True, env_factory=fake_env_factory, export_on_finish=False,
+            check=sloped).learn(2)
+    again = preset_check(args("--resume"))  # through config.json: a tuple comes back as a list
+    assert again.env["terrain.slope_deg"] == [15.0, 15.0] and again.trials == 32
+    assert Check(again, METADATA, 1).cfg.env["terrain.slope_fraction"] == 1.0  # and still validates
 
 
-@pytest.mark.parametrize("flags", [["--check-trials", "64"], ["--check-every", "10"]])
+@pytest.mark.parametrize("flags", [["--check-trials", "64"], ["--check-every", "10"],
+                                   ["--check-set", "terrain.slope_fraction=1.0"]])
 def test_a_recipe_refuses_the_check_flags(tmp_path, capsys, flags):
     from fallrec.training.rl.train import main
 

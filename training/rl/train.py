@@ -115,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--check-trials", type=int, default=None, metavar="N",
                         help=f"trials per check (default {CheckCfg.trials}); a resumed run keeps its check unless "
                              "these flags change it")
+    parser.add_argument("--check-set", dest="check_env", type=parse_override, action="append", default=[],
+                        metavar="FIELD=VALUE", help="an EnvCfg field of the check's trial env (repeatable), e.g. "
+                        "terrain.slope_fraction=1.0 terrain.slope_deg='(15.0, 15.0)' for a check on 15 deg slopes")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                         help="torch.compile the update's actor and critic (AlgoCfg.torch_compile), default on: ~25%% "
                              "faster updates; the first run on a machine compiles ~1 min (cached after); eager if it "
@@ -194,7 +197,8 @@ def _recipe_run(args: argparse.Namespace) -> Recipe | None:
     given = [flag for flag, value in (("--stage", args.stage), ("--iterations", args.iterations),
                                       ("--num-envs", args.num_envs), ("--overlap", args.overlap),
                                       ("--set", args.overrides), ("--check-every", args.check_every),
-                                      ("--check-trials", args.check_trials)) if value]
+                                      ("--check-trials", args.check_trials), ("--check-set", args.check_env))
+             if value]
     if given:
         raise ValueError(f"{', '.join(given)}: a recipe sets every phase's settings and length (recipe "
                          f"{recipe.name!r}); edit or copy its .toml, or train a --preset instead")
@@ -293,12 +297,15 @@ def preset_check(args: argparse.Namespace) -> CheckCfg | None:
     if args.resume and config_path.is_file():
         saved = json.loads(config_path.read_text()).get("check")
     if saved is None and args.check_every is None:
-        if args.check_trials is not None:
-            raise ValueError("--check-trials sizes the check that --check-every turns on: pass --check-every K too")
+        if args.check_trials is not None or args.check_env:
+            raise ValueError("--check-trials and --check-set shape the check that --check-every turns on: pass "
+                             "--check-every K too")
         return None
     check = CheckCfg(**saved) if saved is not None else CheckCfg(every=args.check_every)
     changes = {key: value for key, value in (("every", args.check_every), ("trials", args.check_trials))
                if value is not None}
+    if args.check_env:
+        changes["env"] = {**check.env, **dict(args.check_env)}
     check = dataclasses.replace(check, **changes)
     check.validate("--check-every/--check-trials")
     return check
