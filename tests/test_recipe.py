@@ -100,8 +100,8 @@ def test_default_recipe_phases_carry_the_lineage_settings():
     assert first.algo.l2c2_fraction == 0.25 and not first.algo.overlap_collection
     assert last.algo.schedule == "fixed" and last.policy.std_range == (0.05, 0.4)
     assert last.env_overrides["termination.fall_penalty"] == 10.0 and recipe.phase_envs(len(names) - 1) == 2048
-    # every phase but the last ends once the check (the mean policy) stops gaining
-    assert recipe.check is not None and all(p.end_when.check_plateau for p in recipe.phases[:-1])
+    # every phase ends once the check (the mean policy) stops gaining
+    assert recipe.check is not None and all(p.end_when.check_plateau for p in recipe.phases)
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -359,3 +359,48 @@ def test_recipe_update_is_checked_before_training(tmp_path):
     args = build_parser().parse_args(["--out", str(out), "--recipe-update"])
     with pytest.raises(ValueError, match="pass it with --resume"):
         _recipe_run(args)
+
+
+def test_a_phase_is_over_by_what_it_stored_under_its_own_or_a_revised_rule():
+    """PhaseProgress.over reads `done` again under a (revised) phase: the same rule gives done back; a raised cap
+    or a changed rule lets a phase that ended go on; a spent budget never does."""
+    def ended(**fields) -> PhaseProgress:
+        return PhaseProgress("small", 0, "first", 100, done=True, **fields)
+
+    capped = Phase("first", iterations=50)
+    assert ended().over(capped, 150) and not ended().over(Phase("first", iterations=80), 150)
+    assert ended(budget_spent=True).over(Phase("first", iterations=80), 120)
+    probe = Phase("first", iterations=80, end_when=EndCondition(unassisted_success=0.5, hold_iterations=3))
+    assert ended(held=3).over(probe, 120) and not ended(held=2).over(probe, 120)
+    level = Phase("first", iterations=80, end_when=EndCondition(check_success=0.8))
+    assert ended(checks=[[110, 0.6], [120, 0.85]]).over(level, 120)
+    assert not ended(checks=[[110, 0.6], [120, 0.85]]).over(
+        Phase("first", iterations=80, end_when=EndCondition(check_success=0.9)), 120)
+    plateau = Phase("first", iterations=80, end_when=EndCondition(check_plateau=2))
+    flat = [[110, 0.5], [120, 0.5], [130, 0.5], [140, 0.505]]
+    assert ended(checks=flat).over(plateau, 140)
+    assert not ended(checks=flat).over(Phase("first", iterations=80, end_when=EndCondition(check_plateau=3)), 140)
+    assert not ended(checks=flat).over(
+        Phase("first", iterations=80, end_when=EndCondition(check_plateau=2, min_iterations=60)), 140)
+    assert not PhaseProgress("small", 0, "first", 100).over(capped, 150)  # not done: nothing to read again
+
+
+def test_a_revision_that_raises_the_cap_of_the_phase_that_ran_to_it_continues_that_phase(tmp_path):
+    """A finished run whose last phase ran its cap: resumed under the same recipe it has nothing left; under a
+    revision with a higher cap (or a rule it never met) that phase goes on, from the same checkpoint."""
+    phases = ({"name": "first", "num_envs": 8, "iterations": 3}, {"name": "second", "num_envs": 8, "iterations": 2})
+    old = recipe_from_dict(small_recipe(*phases), "small")
+    run_recipe(old, tmp_path, env_factory=probe_env, console=Console(record=True), progress=False)
+    console = Console(record=True, width=400)
+    run_recipe(old, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
+    assert "every phase of recipe 'small' is done" in console.export_text() and not progress_lines(console)
+    new = recipe_from_dict(small_recipe(phases[0], {**phases[1], "iterations": 4}), "small")
+    check_revision(old, new, PhaseProgress.from_state(
+        read_checkpoint(tmp_path / "checkpoints" / "latest.pt", "fallrec-train")["recipe_phase"]), 5)
+    console = Console(record=True, width=400)
+    run_recipe(new, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
+    lines = progress_lines(console)
+    assert [int(x.split()[1]) for x in lines] == [6, 7] and all("phase 2/2 second" in x for x in lines)
+    saved = read_checkpoint(tmp_path / "checkpoints" / "latest.pt", "fallrec-train")
+    assert saved["iteration"] == 7 and saved["recipe_phase"]["start_iteration"] == 3 and saved["recipe_phase"]["done"]
+    assert (tmp_path / "policy.pt").is_file()

@@ -183,6 +183,28 @@ class PhaseProgress:
             self.done = True
         return self.done
 
+    def over(self, phase: Phase, iteration: int) -> bool:
+        """Whether the phase, at its checkpoint at `iteration`, is over under `phase`'s cap and end rule: `done`
+        read again from what the phase stored (its checks, the probe's run of iterations). For the phase's own
+        recipe it is `done`; under a revision (`fallrec-train --resume --recipe-update`) that raised the cap of a
+        phase that ran to its cap, or changed the rule it ended on, the phase may continue."""
+        if not self.done:
+            return False
+        if self.budget_spent:
+            return True
+        cond, ran = phase.end_when, iteration - self.start_iteration
+        if ran >= phase.iterations:
+            return True
+        if cond is None or ran < cond.min_iterations:
+            return False
+        if cond.unassisted_success is not None and self.held >= cond.hold_iterations:
+            return True
+        last = self.checks[-1] if self.checks else None
+        if cond.check_success is not None and last is not None and last[0] == iteration:
+            return last[1] >= cond.check_success
+        gain = self.window_gain(cond) if cond.check_plateau is not None else None
+        return gain is not None and last is not None and last[0] == iteration and gain < cond.min_gain
+
     def window_gain(self, cond: EndCondition) -> float | None:
         """Mean of the last `check_plateau` checks minus the mean of the ones before them, over the checks from the
         phase's min_iterations on; None before there are twice that many."""
@@ -335,7 +357,10 @@ def check_revision(old: Recipe, new: Recipe, progress: PhaseProgress, iteration:
     trained. Every phase begun so far keeps its name, settings and robots; their caps and end rules may change
     (config.json keeps the version they ran under), but the phase in progress may not end before `iteration`;
     later phases are free. RecipeError names what differs."""
-    current = progress.index + 1 if progress.done else progress.index  # the phase the resume runs first
+    # the phase the resume runs first: the next one, unless the revision reopens the one that ended
+    reopened = progress.done and progress.index < len(new.phases) and not progress.over(
+        new.phases[progress.index], iteration)
+    current = progress.index + 1 if progress.done and not reopened else progress.index
     where = f"recipe {new.name!r} cannot revise the run's"
     if new.name != old.name:
         raise RecipeError(f"{where} recipe {old.name!r}: a revision keeps the recipe's name (its phases' presets "
@@ -354,7 +379,7 @@ def check_revision(old: Recipe, new: Recipe, progress: PhaseProgress, iteration:
                 or new.phase_envs(i) != old.phase_envs(i)):
             raise RecipeError(f"{where}: phase {old.phases[i].name!r} has trained; its stages, `set` and robots "
                               "may not change (only its cap and end rule)")
-    if not progress.done and progress.start_iteration + new.phases[current].iterations <= iteration:
+    if (not progress.done or reopened) and progress.start_iteration + new.phases[current].iterations <= iteration:
         raise RecipeError(f"{where}: phase {old.phases[current].name!r} would end at iteration "
                           f"{progress.start_iteration + new.phases[current].iterations}, the run is at {iteration}")
 

@@ -325,6 +325,8 @@ class Trainer:
                 raise CheckpointError(f"{path}: not a checkpoint of phase {self.phase_index} of recipe "
                                       f"{self.recipe.name!r} (it holds {state})")
             self.phase = PhaseProgress.from_state(state)
+            if self.phase.done and not self.phase.over(self.recipe.phases[self.phase_index], self.iteration):
+                self.phase.done = False  # reopened by a revision of the recipe (PhaseProgress.over)
 
     def _start_from(self, path: Path) -> None:
         """Continue another run's checkpoint under this run's settings: the same networks (architecture must
@@ -702,10 +704,14 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, seed: int = 0, device: st
     if warm_start is None and recipe.warm_start is not None and not (resume and latest.exists()):
         init_from = recipe_warm_start(recipe, out, seed, env_factory, distributed, console)
     if resume and latest.exists():
-        state = read_checkpoint(latest, TRAIN_FORMAT).get("recipe_phase")
+        data = read_checkpoint(latest, TRAIN_FORMAT)
+        state = data.get("recipe_phase")
         if state is None:
             raise CheckpointError(f"{latest}: not a checkpoint of a recipe run")
         done = PhaseProgress.from_state(state)
+        if done.done and done.index < len(recipe.phases) and not done.over(recipe.phases[done.index],
+                                                                            data["iteration"]):
+            done.done = False  # a revision raised the cap or changed the rule the phase ended on: it goes on
         if done.budget_spent:
             if not (out / "policy.pt").is_file():  # killed between the last checkpoint and the export
                 export_checkpoint(latest, out)
