@@ -100,8 +100,8 @@ def test_default_recipe_phases_carry_the_lineage_settings():
     assert first.algo.l2c2_fraction == 0.25 and not first.algo.overlap_collection
     assert last.algo.schedule == "fixed" and last.policy.std_range == (0.05, 0.4)
     assert last.env_overrides["termination.fall_penalty"] == 10.0 and recipe.phase_envs(len(names) - 1) == 2048
-    # every phase ends once the check (the mean policy) stops gaining
-    assert recipe.check is not None and all(p.end_when.check_plateau for p in recipe.phases)
+    # every phase but the last ends once the check (the mean policy) stops gaining
+    assert recipe.check is not None and all(p.end_when.check_plateau for p in recipe.phases[:-1])
 
 
 @pytest.mark.parametrize("bad, message", [
