@@ -174,14 +174,20 @@ class PhaseProgress:
                 met = unassisted_success is not None and unassisted_success >= cond.unassisted_success
                 self.held = self.held + 1 if met else 0
                 self.done |= self.held >= cond.hold_iterations
-            if cond.check_success is not None and check_success is not None:
-                self.done |= check_success >= cond.check_success
-            if cond.check_plateau is not None and check_success is not None:
-                gain = self.window_gain(cond)
-                self.done |= gain is not None and gain < cond.min_gain
+            self.done |= self._check_rule_met(cond, check_success)
         if iteration >= self.start_iteration + phase.iterations:
             self.done = True
         return self.done
+
+    def _check_rule_met(self, cond: EndCondition, check_success: float | None) -> bool:
+        """Whether a check rule ends the phase at a check with this success (already in `checks`); None: no check
+        ran at this iteration."""
+        if check_success is None:
+            return False
+        if cond.check_success is not None and check_success >= cond.check_success:
+            return True
+        gain = self.window_gain(cond) if cond.check_plateau is not None else None
+        return gain is not None and gain < cond.min_gain
 
     def over(self, phase: Phase, iteration: int) -> bool:
         """Whether the phase, at its checkpoint at `iteration`, is over under `phase`'s cap and end rule: `done`
@@ -199,11 +205,12 @@ class PhaseProgress:
             return False
         if cond.unassisted_success is not None and self.held >= cond.hold_iterations:
             return True
-        last = self.checks[-1] if self.checks else None
-        if cond.check_success is not None and last is not None and last[0] == iteration:
-            return last[1] >= cond.check_success
-        gain = self.window_gain(cond) if cond.check_plateau is not None else None
-        return gain is not None and last is not None and last[0] == iteration and gain < cond.min_gain
+        at_checkpoint = self.checks[-1][1] if self.checks and self.checks[-1][0] == iteration else None
+        return self._check_rule_met(cond, at_checkpoint)
+
+    def reopened(self, phases: tuple[Phase, ...], iteration: int) -> bool:
+        """Whether a phase that ended goes on under these phases (a revised recipe's): see `over`."""
+        return self.done and self.index < len(phases) and not self.over(phases[self.index], iteration)
 
     def window_gain(self, cond: EndCondition) -> float | None:
         """Mean of the last `check_plateau` checks minus the mean of the ones before them, over the checks from the
@@ -358,8 +365,7 @@ def check_revision(old: Recipe, new: Recipe, progress: PhaseProgress, iteration:
     (config.json keeps the version they ran under), but the phase in progress may not end before `iteration`;
     later phases are free. RecipeError names what differs."""
     # the phase the resume runs first: the next one, unless the revision reopens the one that ended
-    reopened = progress.done and progress.index < len(new.phases) and not progress.over(
-        new.phases[progress.index], iteration)
+    reopened = progress.reopened(new.phases, iteration)
     current = progress.index + 1 if progress.done and not reopened else progress.index
     where = f"recipe {new.name!r} cannot revise the run's"
     if new.name != old.name:

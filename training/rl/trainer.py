@@ -325,7 +325,7 @@ class Trainer:
                 raise CheckpointError(f"{path}: not a checkpoint of phase {self.phase_index} of recipe "
                                       f"{self.recipe.name!r} (it holds {state})")
             self.phase = PhaseProgress.from_state(state)
-            if self.phase.done and not self.phase.over(self.recipe.phases[self.phase_index], self.iteration):
+            if self.phase.reopened(self.recipe.phases, self.iteration):
                 self.phase.done = False  # reopened by a revision of the recipe (PhaseProgress.over)
 
     def _start_from(self, path: Path) -> None:
@@ -709,8 +709,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, seed: int = 0, device: st
         if state is None:
             raise CheckpointError(f"{latest}: not a checkpoint of a recipe run")
         done = PhaseProgress.from_state(state)
-        if done.done and done.index < len(recipe.phases) and not done.over(recipe.phases[done.index],
-                                                                            data["iteration"]):
+        if done.reopened(recipe.phases, data["iteration"]):
             done.done = False  # a revision raised the cap or changed the rule the phase ended on: it goes on
         if done.budget_spent:
             if not (out / "policy.pt").is_file():  # killed between the last checkpoint and the export
