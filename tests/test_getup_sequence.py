@@ -76,3 +76,26 @@ def test_precheck_reproduces_the_viewer_stepping(core):
     for name in ("base_height", "uprightness", "valid"):
         np.testing.assert_array_equal(getattr(again, name), getattr(rec, name))
     assert gs.succeeded(again, core.env.criteria) == gs.succeeded(rec, core.env.criteria)
+
+
+def test_slope_names_and_range():
+    assert gs.stem("left") == "getup_left" and gs.stem("left", 15.0) == "getup_left_slope15"
+    assert gs.stem("prone", 7.5) == "getup_prone_slope7.5"
+    args = gs.build_parser().parse_args(["--slope-deg", "15"])
+    assert (args.slope_deg, args.slope_heading) == (15.0, 90.0)
+    for bad in ("-1", "25"):
+        with pytest.raises(SystemExit):
+            gs.build_parser().parse_args(["--slope-deg", bad])
+
+
+def test_slope_trial_starts_on_the_tilted_ground(core):
+    """--slope-deg tilts the viewer's ground before the start pose, which is placed on it: the same pose as on
+    flat ground, rotated with the ground, at the same height above it; and the next flat trial is flat again."""
+    flat, _ = gs.run_trial(core, "supine", 2, [0, 1])
+    tilted, _ = gs.run_trial(core, "supine", 2, [0, 1], terrain=(15.0, 90.0))
+    assert core.terrain == (15.0, 90.0) and core.env.params.slope[0] == pytest.approx(np.deg2rad(15.0))
+    assert tilted[0]["base_height"] == pytest.approx(flat[0]["base_height"], abs=1e-6)
+    assert np.abs(tilted[0]["qpos"][3:7] - flat[0]["qpos"][3:7]).max() > 0.05  # the base orientation turned
+    again, _ = gs.run_trial(core, "supine", 2, [0, 1])
+    assert core.terrain == (0.0, 0.0)
+    np.testing.assert_array_equal(again[0]["qpos"], flat[0]["qpos"])

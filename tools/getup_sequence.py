@@ -1,7 +1,7 @@
 """README picture sequence: a policy getting up in the viewer, one row of frames per fallen posture.
 
 python -m tools.getup_sequence [--checkpoint PATH] [--postures supine,prone,left,right]
-    [--times 0,1,2,3,4,6] [--seed N] [--find-success N] [--out static/getup]
+    [--times 0,1,2,3,4,6] [--seed N] [--find-success N] [--slope-deg D --slope-heading H] [--out static/getup]
 
 Per posture, in the running viewer (paused): `SimCore.set_start_pose(posture, seed)` (the Pose tab's start
 pose, with a fixed seed), the "MoE policy" controller, then the Step button's `SimLoop.step_once` up to each
@@ -11,7 +11,11 @@ loop (training/sim/trials.py) on a plain SimCore's env (the viewer's env and con
 it picks the seed for --find-success and is the reference the viewer run must reproduce. Both runs are judged by
 the one success rule (trials.success).
 
-Writes <out>/getup_<posture>.png (frames side by side, cropped to the robot) and <out>/getup_<posture>.json.
+With --slope-deg the ground is tilted first, as the World tab's Slope and Slope heading sliders do
+(`SimCore.set_terrain`), and the start pose is placed on it.
+
+Writes <out>/getup_<posture>.png (frames side by side, cropped to the robot) and <out>/getup_<posture>.json;
+on a slope <out>/getup_<posture>_slope<D>.png and .json.
 """
 
 from __future__ import annotations
@@ -119,6 +123,19 @@ def to_frame(png: bytes, px: int = FRAME_PX) -> np.ndarray:
     return np.asarray(img.resize((px, round(px * img.height / img.width)), Image.Resampling.LANCZOS))
 
 
+def stem(posture: str, slope_deg: float = 0.0) -> str:
+    """File name of one posture's row: getup_<posture>, on a slope getup_<posture>_slope<D>."""
+    return f"getup_{posture}" + (f"_slope{slope_deg:g}" if slope_deg else "")
+
+
+def terrain_range(slope_deg: float) -> float:
+    """The World tab's slope range (SimCore.set_terrain clips to it; a picture must show what was asked)."""
+    if not 0.0 <= slope_deg <= 20.0:
+        raise argparse.ArgumentTypeError(f"--slope-deg must lie in [0, 20] (the viewer's Slope slider), "
+                                         f"got {slope_deg}")
+    return slope_deg
+
+
 def shown_path(path: Path) -> str:
     """Repository-relative when inside it: the sidecar is committed next to the README."""
     try:
@@ -146,8 +163,11 @@ def sample(env, t: float) -> dict:
     }
 
 
-def start_trial(core, posture: str, seed: int) -> dict:
+def start_trial(core, posture: str, seed: int, terrain: tuple[float, float] = (0.0, 0.0)) -> dict:
+    """The controller, the ground (slope, heading in degrees, as the World tab sets it) and the seeded start pose
+    on that ground."""
     core.set_controller(CONTROLLER)
+    core.set_terrain(*terrain)
     core.set_start_pose(posture, seed=seed)
     return sample(core.env, 0.0)
 
@@ -170,12 +190,13 @@ def mark_unstable(states: list[dict], start: dict) -> list[dict]:
     return states
 
 
-def run_trial(core, posture: str, seed: int, steps: list[int]) -> tuple[list[dict], TrialRecord]:
+def run_trial(core, posture: str, seed: int, steps: list[int],
+              terrain: tuple[float, float] = (0.0, 0.0)) -> tuple[list[dict], TrialRecord]:
     """The pre-check: the trial through the shared trial loop, on the viewer's env with the viewer's controller
     (what SimCore.step calls; with no drag or auto push the rest of it does not touch the physics). Returns the
     state at each frame and the per-step record. After an unstable reset the runs part (the viewer resets to
     standing, the env to a training posture); such a trial failed either way."""
-    start = start_trial(core, posture, seed)
+    start = start_trial(core, posture, seed, terrain)
     env, totals = core.env, np.cumsum(steps).tolist()
     at = {0: start}
 
@@ -187,12 +208,13 @@ def run_trial(core, posture: str, seed: int, steps: list[int]) -> tuple[list[dic
     return mark_unstable([dict(at[n]) for n in totals], start), rec
 
 
-def find_seed(core, posture: str, seed: int, tries: int, steps: list[int]) -> tuple[int, int, list[dict], bool]:
+def find_seed(core, posture: str, seed: int, tries: int, steps: list[int],
+              terrain: tuple[float, float] = (0.0, 0.0)) -> tuple[int, int, list[dict], bool]:
     """First seed in seed..seed+tries-1 whose trial succeeds (the success rule); else `seed` itself. Returns the
     seed, the seeds tried, its frames and whether it succeeded."""
     first: list[dict] = []
     for k in range(max(tries, 1)):
-        states, rec = run_trial(core, posture, seed + k, steps)
+        states, rec = run_trial(core, posture, seed + k, steps, terrain)
         first = first or states
         if succeeded(rec, core.env.criteria):
             return seed + k, k + 1, states, True
@@ -254,14 +276,14 @@ def advance(sim, core, counter: FrameCounter, n: int, t0: float, per_step: list[
     return {**sample(core.env, core.t - t0), "frame": counter.count + 1}
 
 
-def record_posture(app, page, counter: FrameCounter, posture: str, seed: int,
-                   steps: list[int]) -> tuple[list[bytes], list[dict], dict, TrialRecord]:
+def record_posture(app, page, counter: FrameCounter, posture: str, seed: int, steps: list[int],
+                   terrain: tuple[float, float] = (0.0, 0.0)) -> tuple[list[bytes], list[dict], dict, TrialRecord]:
     """Start pose (paused) -> step to each time -> screenshot the canvas centre once the page has drawn it."""
     sim, core = app.sim, app.core
 
     def prepare() -> tuple[dict, float]:
         sim.set_paused(True)  # before the start pose, so the loop never steps between the two
-        return start_trial(core, posture, seed), core.t
+        return start_trial(core, posture, seed, terrain), core.t
 
     start, t0 = in_sim(sim, prepare)
     box = crop_box(page.locator("canvas").first.bounding_box())
@@ -320,7 +342,7 @@ def sidecar(args, posture: str, search: tuple[int, int, list[dict], bool], state
         "seed": seed,
         "seed_search": {"first_seed": args.seed, "seeds_tried": tried, "found": found}
         if args.find_success else None,
-        "image": f"getup_{posture}.png",
+        "image": f"{stem(posture, args.slope_deg)}.png",
         "times": [st["t"] for st in states],
         "frames": [{"t": st["t"], "base_height": round(st["base_height"], 4),
                     "uprightness": round(st["uprightness"], 4), "standing": st["standing"], "unstable": st["unstable"]}
@@ -333,7 +355,10 @@ def sidecar(args, posture: str, search: tuple[int, int, list[dict], bool], state
                          "rule": "stood, never fallen afterwards, no unstable reset (every control step)",
                          "source": "training/sim/trials.py: success"},
         "start_qpos": [round(float(v), 6) for v in start["qpos"]],
-        "conditions": "viewer env (make_live_env): nominal physics, flat ground, no pushes, no timeouts",
+        "conditions": "viewer env (make_live_env): nominal physics, no pushes, no timeouts, "
+                      + (f"a {args.slope_deg:g} deg slope rising towards heading {args.slope_heading:g} deg"
+                         if args.slope_deg else "flat ground"),
+        "terrain": {"slope_deg": args.slope_deg, "heading_deg": args.slope_heading},
         "reproduces_precheck": compare(states, precheck),
     }
 
@@ -347,6 +372,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the start pose's draw")
     p.add_argument("--find-success", type=int, default=0, metavar="N",
                    help="try seeds seed..seed+N-1 without a browser first; keep the first that succeeds")
+    p.add_argument("--slope-deg", type=lambda v: terrain_range(float(v)), default=0.0,
+                   help="tilt the ground first (the World tab's Slope, 0-20 deg); default flat")
+    p.add_argument("--slope-heading", type=float, default=90.0,
+                   help="direction (deg) in which the slope rises, as the World tab's Slope heading (default 90)")
     p.add_argument("--frame-px", type=int, default=FRAME_PX)
     p.add_argument("--out", type=Path, default=OUT)
     return p
@@ -360,7 +389,8 @@ def precheck_all(args) -> tuple[list[int], dict[str, tuple[int, int, list[dict],
     core = SimCore(checkpoint=args.checkpoint_path)
     try:
         steps = step_counts(args.times, core.env.step_dt)
-        return steps, {p: find_seed(core, p, args.seed, args.find_success, steps) for p in args.postures}
+        terrain = (args.slope_deg, args.slope_heading)
+        return steps, {p: find_seed(core, p, args.seed, args.find_success, steps, terrain) for p in args.postures}
     finally:
         core.close()
 
@@ -398,12 +428,14 @@ def main(argv: list[str] | None = None) -> None:
             browser, page = open_page(pw, app.url)
             for posture in args.postures:
                 t1 = time.perf_counter()
-                shots, states, start, rec = record_posture(app, page, counter, posture, chosen[posture][0], steps)
-                write_png(args.out / f"getup_{posture}.png", shots, states, args.frame_px)
+                name = stem(posture, args.slope_deg)
+                shots, states, start, rec = record_posture(app, page, counter, posture, chosen[posture][0], steps,
+                                                           (args.slope_deg, args.slope_heading))
+                write_png(args.out / f"{name}.png", shots, states, args.frame_px)
                 meta = sidecar(args, posture, chosen[posture], states, start, rec, app.core.env.criteria)
-                (args.out / f"getup_{posture}.json").write_text(json.dumps(meta, indent=2) + "\n")
+                (args.out / f"{name}.json").write_text(json.dumps(meta, indent=2) + "\n")
                 print(f"{posture}: seed {meta['seed']}, success: {meta['success']}, "
-                      f"{time.perf_counter() - t1:.1f} s -> {args.out / f'getup_{posture}.png'}")
+                      f"{time.perf_counter() - t1:.1f} s -> {args.out / f'{name}.png'}")
             browser.close()
     finally:
         app.close()
