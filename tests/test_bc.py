@@ -4,6 +4,7 @@ Tiny: a few robots for 0.3 s of simulated time, tiny networks, the fake env wher
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 
@@ -268,12 +269,37 @@ def test_a_dataset_of_another_layout_or_preset_is_refused():
     with pytest.raises(bc.BCError, match=r"layout does not fit preset cpu's env: groups.policy: dataset \[500\], "
                                          r"preset \[540\]"):
         bc.fit_clone(data, preset, env_factory=fake_env_factory, log=lambda _: None)
-    other = get_preset("no-phi")
-    other.env_overrides["resets.bank_size_per_posture"] = 32
+    other = tiny_preset(**{"randomization.friction": (0.5, 1.0)})
+    other.name = "cpu-grippy"
     data = synthetic_dataset(other, getups=4, steps=3)
-    with pytest.raises(bc.BCError, match=r"recorded with preset 'cpu/no-phi', whose env differs from 'cpu'.*"
-                                         r"rewards.use_phi"):
+    with pytest.raises(bc.BCError, match=r"recorded with preset 'cpu-grippy', whose env differs from 'cpu'.*"
+                                         r"randomization.friction"):
         bc.fit_clone(data, preset, env_factory=fake_env_factory, log=lambda _: None)
+
+
+def test_reward_settings_are_not_part_of_a_recording():
+    """The planner acts on its own cost: presets that differ only in their rewards (Table III's no-phi and
+    no-adaptive rows) record the same get-ups, under one key, and fit each other's datasets, old ones included
+    (written with the reward settings in their `env`). A change of physics still parts them."""
+    def sized(name):
+        preset = get_preset(name)
+        apply_overrides(preset, {**SIZES, "env.resets.bank_size_per_posture": 32})
+        return preset
+
+    ours, no_phi, no_adaptive = sized("cpu"), sized("no-phi"), sized("no-adaptive")
+    assert env_cfg_from_overrides(no_phi.env_overrides).rewards != env_cfg_from_overrides(ours.env_overrides).rewards
+    key = bc.recording_key(ours, 192, 6.0, 0, 1.0)
+    assert bc.recording_key(no_phi, 192, 6.0, 0, 1.0) == bc.recording_key(no_adaptive, 192, 6.0, 0, 1.0) == key
+    grippy = tiny_preset(**{"randomization.friction": (0.5, 1.0)})
+    assert bc.recording_key(grippy, 192, 6.0, 0, 1.0) != key
+    assert bc.recording_key(ours, 192, 6.0, 1, 1.0) != key
+
+    data = synthetic_dataset(no_phi, getups=8, steps=3)
+    data.meta["env"] = dataclasses.asdict(bc.recording_env_cfg(no_phi))  # an older dataset: every field
+    assert "rewards" in data.meta["env"]
+    alg, _ = bc.fit_clone(data, ours, bc.FitCfg(epochs=1, batch_size=8), env_factory=fake_env_factory,
+                          log=lambda _: None)
+    assert alg is not None
 
 
 def test_cli_errors_are_one_line_and_exit_2(tmp_path, capsys):

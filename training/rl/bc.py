@@ -109,9 +109,17 @@ def recording_key(preset: Preset, robots: int, seconds: float, seed: int, hold_s
     return hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def env_identity(cfg: EnvCfg) -> dict[str, Any]:
-    """What a dataset's data depends on in its env config (the thread count does not change it)."""
-    return {k: v for k, v in dataclasses.asdict(cfg).items() if k != "nthread"}
+# EnvCfg fields a recording does not depend on: the thread count, and the reward settings (the planner acts on its
+# own cost, planner/cost.py; rewards change neither the physics, the observations nor, in the recording env, when
+# a robot's steps end). So the no-phi and no-adaptive rows of Table III clone the get-ups ours records.
+NOT_RECORDED = ("nthread", "rewards")
+
+
+def env_identity(cfg: EnvCfg | dict[str, Any]) -> dict[str, Any]:
+    """What a dataset's data depends on in its env config (or in a dataset's stored `env`, which older datasets
+    wrote with every field)."""
+    fields = cfg if isinstance(cfg, dict) else dataclasses.asdict(cfg)
+    return {k: v for k, v in fields.items() if k not in NOT_RECORDED}
 
 
 def obs_layout(env, obs: TensorDict) -> dict[str, Any]:
@@ -310,7 +318,7 @@ def check_dataset(data: GetupDataset, preset: Preset, layout: dict[str, Any], so
     if diff:
         raise BCError(f"{source}: its observation/action layout does not fit preset {preset.name}'s env: "
                       + "; ".join(diff[:6]))
-    diff = differences(data.meta.get("env", {}), env_identity(recording_env_cfg(preset)))
+    diff = differences(env_identity(data.meta.get("env", {})), env_identity(recording_env_cfg(preset)))
     if diff:
         raise BCError(f"{source}: recorded with preset {data.meta.get('preset')!r}, whose env differs from "
                       f"{preset.name!r}'s: " + "; ".join(diff[:6]) + f"; record it again with --preset {preset.name}")
