@@ -188,16 +188,20 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
     "quiet": ("action noise bound halved: std at most 0.4 (0.12 upright) instead of 0.8 (0.24)",
               {"policy.std_range": (0.05, 0.4), "policy.init_std": 0.4}),
     # Why (issue 23): the shipped policy gets up on 15 deg in 20.6 % of trials and from `arbitrary` starts in 88 %.
-    # In training 30 % of the robots stood on a slope uniform in 0-15 deg (10 % above 10 deg) and 10 % of the resets
-    # were twisted. Here 60 % stand on 0-20 deg (30 % above 10 deg, 15 % above 15) on every heading, a fifth of the
-    # resets are `arbitrary`; the probe stays on flat ground with the four postures, so it still reads flat success.
-    # A new skill, so the adaptive-KL rate again (desired KL 0.005, polish's): from quiet 10000 at the fixed 1e-4
-    # of `anneal`, 100 iterations on 2048 robots changed nothing (selection trials, seed 11: 15 deg 22.75 ->
-    # 21.5 %, arbitrary 91.75 -> 89.75 %, both within noise).
-    "slopes": ("60 % of the robots on slopes of 0-20 deg (was 30 % on 0-15), 20 % twisted (`arbitrary`) starts, "
-               "adaptive-KL learning rate",
-               {"env.terrain.slope_fraction": 0.6, "env.terrain.slope_deg": (0.0, 20.0),
-                "env.resets.arbitrary_fraction": 0.2, "env.resets.crouch_fraction": 0.2,
+    # In training 30 % of the robots stood on a slope uniform in 0-15 deg and 10 % of the resets were twisted.
+    # The first version of this stage (60 % on 0-20 deg, run to 10650 in runs/slopes: its 15 deg checks stayed at
+    # 22-24 %) kept the lineage's stuck replay at half the fallen starts, and a replayed start takes its record's
+    # physical parameters, slope included, while only flat-ground starts are recorded (env._record_stuck): so only
+    # 13.5 % of its episodes were a fallen posture on a slope, 5 % on one steeper than 13 deg. Here three in four
+    # robots stand on 5-20 deg on every heading (the probe slice stays flat), a fifth of the fallen starts replay a
+    # flat stuck one, fewer start standing or crouched, a fifth are `arbitrary`: 36 % of the episodes are a fallen
+    # posture on a slope, 17 % steeper than 13 deg. A new skill, so the adaptive-KL rate again (desired KL 0.005,
+    # polish's): from quiet 10000 at the fixed 1e-4 of `anneal`, 100 iterations on 2048 robots changed nothing.
+    "slopes": ("75 % of the robots on slopes of 5-20 deg (was 30 % on 0-15), stuck replay on a fifth of the "
+               "fallen starts (was half, flat ones only), 20 % twisted (`arbitrary`) starts, adaptive-KL rate",
+               {"env.terrain.slope_fraction": 0.75, "env.terrain.slope_deg": (5.0, 20.0),
+                "env.stuck_replay.fraction": 0.2, "env.resets.arbitrary_fraction": 0.2,
+                "env.resets.crouch_fraction": 0.1, "env.resets.stand_fraction": 0.1,
                 "algo.schedule": "adaptive"}),
     # Why (issue 26): after the first stand the shipped policy's feet travel 15-20 cm in quick catch steps; in
     # stage III no reward term sees foot motion (rewards.py, standing_foot_speed). At 1.5 m/s of one foot the cost
