@@ -381,6 +381,26 @@ def test_stuck_starts_are_recorded_and_replayed_whole():
     assert extras["log"]["Curriculum/stuck_replay_records"] == 8.0
 
 
+def test_stuck_replay_takes_flat_ground_from_its_records():
+    """Only flat-ground stuck starts are recorded, and a replay takes its record's ground: replayed starts are
+    flat whatever the terrain settings say (why the `slopes` stage replays on a fifth of the fallen starts only,
+    rl/presets.py)."""
+    env = _stuck_replay_env(n=16, fraction=0.5)
+    env._step_count = env.max_episode_length + 1
+    env.reset_envs(np.arange(16))  # flat starts (slope fraction 0), recorded when they end stuck
+    _finish_all(env)
+    assert env.stuck_replay.size > 0
+    env.cfg.terrain.slope_fraction, env.cfg.terrain.slope_deg = 1.0, (10.0, 15.0)
+    added = env.stuck_replay.added
+    for _ in range(3):
+        env.reset_envs(np.arange(16))
+        assert env.replayed.any() and (~env.replayed).any()
+        assert (env.params.slope[env.replayed] == 0.0).all()
+        assert (np.rad2deg(env.params.slope[~env.replayed]) >= 10.0 - 1e-9).all()
+        _finish_all(env)  # these end stuck too: the sloped ones are not recorded, replayed ones never again
+    assert env.stuck_replay.added == added
+
+
 def test_stuck_replay_spares_the_probe_and_robots_that_stood():
     env = _stuck_replay_env(n=8, probe_fraction=0.5)
     env._step_count = env.max_episode_length + 1
