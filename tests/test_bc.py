@@ -498,10 +498,10 @@ def test_bad_dagger_inputs_are_named_in_one_line(dagger_run, tmp_path, capsys):
     wider.policy.expert_hidden = (64, 16, 16)
     assert "a warm start of preset 'cpu', whose settings differ from 'cpu''s: policy.expert_hidden" in \
         error(preset=wider)
-    other = get_preset("no-phi")
-    other.env_overrides["resets.bank_size_per_posture"] = 32
+    other = tiny_preset(**{"randomization.friction": (0.5, 1.0)})
+    other.name = "cpu-grippy"
     other_data = synthetic_dataset(other, getups=4, steps=3).save(tmp_path / "other.npz")
-    assert "recorded with preset 'cpu/no-phi', whose env differs from 'cpu'" in error(data_path=other_data)
+    assert "recorded with preset 'cpu-grippy', whose env differs from 'cpu'" in error(data_path=other_data)
     assert "is an .npz file" in error(save_data=tmp_path / "union.txt")
     (tmp_path / "d.pt").write_text("")
     assert "already exists" in error()

@@ -13,7 +13,7 @@ from test_train import tb_scalars
 from fallrec.training.rl import check as check_mod
 from fallrec.training.rl.check import Check, CheckCfg
 from fallrec.training.rl.policy_io import read_checkpoint
-from fallrec.training.rl.recipe import EndCondition, Phase, PhaseProgress, RecipeError, recipe_from_dict
+from fallrec.training.rl.recipe import EndCondition, Phase, PhaseProgress, RecipeError, describe_end, recipe_from_dict
 from fallrec.training.rl.trainer import run_recipe
 from fallrec.training.sim.trials import TrialRecord
 
@@ -72,6 +72,8 @@ def test_every_check_meets_the_same_trials():
     ({"check": {}, "end_when": {"check_success": 0.5, "unassisted_success": 0.5}}, "end_when takes one of"),
     ({"check": {}, "end_when": {"check_plateau": 0}}, "check_plateau must be a positive integer"),
     ({"check": {}, "end_when": {"check_success": 1.5}}, "0 < check_success <= 1"),
+    ({"check": {}, "end_when": {"check_plateau": 2, "plateau_min": 1.5}}, "plateau_min is a success in"),
+    ({"check": {}, "end_when": {"check_success": 0.5, "plateau_min": 0.3}}, "plateau_min is a success in"),
 ])
 def test_bad_checks_and_check_rules_are_refused(bad, message):
     phase = {"name": "a", "iterations": 3, **({"end_when": bad["end_when"]} if "end_when" in bad else {})}
@@ -96,6 +98,25 @@ def test_a_phase_ends_at_a_check_above_its_level_or_on_a_plateau_of_checks():
     ended = [it for it in range(1, 90) if progress.advance(plateau, it, None, checks.get(it))]
     assert ended[0] == 70 and progress.window_gain(plateau.end_when) == pytest.approx(0.01)
     assert PhaseProgress.from_state({**progress.state_dict(), "stale": 3}).checks == progress.checks  # old field
+
+
+def test_a_plateau_below_its_floor_does_not_end_the_phase():
+    """A run that has not learned the task is flat too (checks at 0 %): with plateau_min the plateau counts only
+    once the last window reaches it, so the phase runs on (here to its cap) until it does."""
+    floor = EndCondition(check_plateau=2, plateau_min=0.3)
+    phase = Phase("learn", iterations=120, end_when=floor)
+    progress = PhaseProgress("r", 0, "learn", start_iteration=0)
+    checks = {10: 0.0, 20: 0.0, 30: 0.0, 40: 0.0, 50: 0.0, 60: 0.0}
+    assert [it for it in range(1, 121) if progress.advance(phase, it, None, checks.get(it))][0] == 120
+    assert progress.window_gain(floor) == 0.0 and progress.window_mean(floor) == 0.0
+    no_floor = Phase("learn", iterations=120, end_when=EndCondition(check_plateau=2))
+    progress = PhaseProgress("r", 0, "learn", start_iteration=0)
+    assert [it for it in range(1, 121) if progress.advance(no_floor, it, None, checks.get(it))][0] == 40
+    # Flat above the floor ends it: at 80 the last two average 0.35 and gained nothing over the two before.
+    checks = {10: 0.0, 20: 0.1, 30: 0.2, 40: 0.3, 50: 0.35, 60: 0.35, 70: 0.35, 80: 0.35}
+    progress = PhaseProgress("r", 0, "learn", start_iteration=0)
+    assert [it for it in range(1, 121) if progress.advance(phase, it, None, checks.get(it))][0] == 80
+    assert progress.over(phase, 80) and "at 30% or more" in describe_end(floor)
 
 
 def test_a_recipe_phase_ends_on_a_plateau_of_checks_and_resumes_with_them(tmp_path):

@@ -63,7 +63,9 @@ class EndCondition:
       the k before them by `min_gain` (a plateau of what fallrec-eval measures; needs 2k checks, so a phase runs
       at least 2k checks' iterations past min_iterations). Means over windows, not the best single check: one
       check swings by several points (256 trials, and the policy moves between checkpoints), and the first checks
-      of a phase that trades one failure for another (polish) may sit above its next ones;
+      of a phase that trades one failure for another (polish) may sit above its next ones. With `plateau_min` a
+      plateau counts only once the mean of the last k checks reaches it: a run that has not learned the task yet
+      (checks at 0 %) is flat too, and should not go on to the next phase for it;
     - `unassisted_success`: Train/unassisted_success (the probe robots' success over their last 256 episodes,
       sampled actions) has been at least this for `hold_iterations` iterations in a row.
 
@@ -75,6 +77,7 @@ class EndCondition:
     check_success: float | None = None
     check_plateau: int | None = None
     min_gain: float = 0.01
+    plateau_min: float = 0.0
 
     @property
     def needs_check(self) -> bool:
@@ -186,8 +189,10 @@ class PhaseProgress:
             return False
         if cond.check_success is not None and check_success >= cond.check_success:
             return True
-        gain = self.window_gain(cond) if cond.check_plateau is not None else None
-        return gain is not None and gain < cond.min_gain
+        if cond.check_plateau is None:
+            return False
+        gain = self.window_gain(cond)
+        return gain is not None and gain < cond.min_gain and self.window_mean(cond) >= cond.plateau_min
 
     def over(self, phase: Phase, iteration: int) -> bool:
         """Whether the phase, at its checkpoint at `iteration`, is over under `phase`'s cap and end rule: `done`
@@ -220,6 +225,12 @@ class PhaseProgress:
         if k is None or len(counted) < 2 * k:
             return None
         return sum(counted[-k:]) / k - sum(counted[-2 * k:-k]) / k
+
+    def window_mean(self, cond: EndCondition) -> float | None:
+        """Mean of the last `check_plateau` checks counted by the plateau rule; None before there are that many."""
+        k = cond.check_plateau
+        counted = [s for it, s in self.checks if it - self.start_iteration >= cond.min_iterations]
+        return None if k is None or len(counted) < k else sum(counted[-k:]) / k
 
     def state_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -261,8 +272,9 @@ def describe_end(cond: EndCondition) -> str:
     if cond.check_success is not None:
         return f"at the first check with success >= {cond.check_success:.0%}{after}"
     if cond.check_plateau is not None:
+        floor = f", at {cond.plateau_min:.0%} or more" if cond.plateau_min else ""
         return (f"once the mean of the last {cond.check_plateau} checks is not {100 * cond.min_gain:g} points above "
-                f"the {cond.check_plateau} before{after}")
+                f"the {cond.check_plateau} before{floor}{after}")
     return (f"once unassisted success >= {cond.unassisted_success:.0%} for {cond.hold_iterations} "
             f"iterations{after}")
 
@@ -272,7 +284,8 @@ def _end_condition(end: Any, where: str) -> EndCondition:
     rules = ("check_success", "check_plateau", "unassisted_success")
     if not isinstance(end, dict) or set(end) - fields or sum(end.get(k) is not None for k in rules) != 1:
         raise RecipeError(f"{where}: end_when takes one of check_success, check_plateau or unassisted_success, "
-                          f"and min_iterations, min_gain (check_plateau) or hold_iterations (unassisted_success); "
+                          f"and min_iterations, min_gain and plateau_min (check_plateau) or hold_iterations "
+                          f"(unassisted_success); "
                           f"got {end!r}")
     cond = EndCondition(**end)
     for name in ("check_success", "unassisted_success"):
@@ -284,6 +297,8 @@ def _end_condition(end: Any, where: str) -> EndCondition:
     if cond.hold_iterations < 1 or cond.min_iterations < 0 or not 0.0 <= cond.min_gain < 1.0:
         raise RecipeError(f"{where}: end_when needs hold_iterations >= 1, min_iterations >= 0, 0 <= min_gain < 1; "
                           f"got {cond}")
+    if not 0.0 <= cond.plateau_min <= 1.0 or (cond.plateau_min and cond.check_plateau is None):
+        raise RecipeError(f"{where}: end_when plateau_min is a success in [0, 1] for check_plateau, got {end!r}")
     return cond
 
 

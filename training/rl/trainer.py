@@ -526,8 +526,9 @@ class Trainer:
         if cond is not None and cond.check_plateau is not None:  # how close the phase is to its end
             gain = self.phase.window_gain(cond)
             k = cond.check_plateau
+            floor = f" once they average {100 * cond.plateau_min:g} %" if cond.plateau_min else ""
             line += (f" | phase {self.phase.name}: " + (f"last {k} checks {100 * gain:+.1f} points over the {k} "
-                     f"before (ends below {100 * cond.min_gain:+g})" if gain is not None else
+                     f"before (ends below {100 * cond.min_gain:+g}{floor})" if gain is not None else
                      f"plateau rule from {2 * k} checks"))
         return line
 
