@@ -189,7 +189,7 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
               {"policy.std_range": (0.05, 0.4), "policy.init_std": 0.4}),
     # Why (issue 23): the shipped policy gets up on 15 deg in 20.6 % of trials and from `arbitrary` starts in 88 %.
     # In training 30 % of the robots stood on a slope uniform in 0-15 deg and 10 % of the resets were twisted.
-    # The first version of this stage (60 % on 0-20 deg, run to 10650 in runs/slopes: its 15 deg checks stayed at
+    # The first version of this stage (60 % on 0-20 deg, run to 10700 in runs/slopes: its 15 deg checks stayed at
     # 22-24 %) kept the lineage's stuck replay at half the fallen starts, and a replayed start takes its record's
     # physical parameters, slope included, while only flat-ground starts are recorded (env._record_stuck): so only
     # 13.5 % of its episodes were a fallen posture on a slope, 5 % on one steeper than 13 deg. Here three in four
