@@ -11,6 +11,7 @@ import torch
 from conftest import small_trial_cfg
 
 from fallrec.training.planner import CostWeights, PlannerCfg, PredictiveSampler
+from fallrec.training.planner.bench import label_cost
 from fallrec.training.planner.spline import interpolate, shift
 from fallrec.training.sim.env import FallRecoveryEnv
 from fallrec.training.sim.resets import FALLEN_POSTURES
@@ -357,3 +358,9 @@ def test_a_slow_controller_slows_the_sim_loop_down_instead_of_bursting():
     n = loop.advance(1.0)
     assert n == 1 and time.perf_counter() - t0 < 0.1
     assert loop._budget <= SlowCore.env.step_dt
+
+
+def test_the_label_benchmark_measures_a_repeat_labels_disagreement():
+    lab = label_cost(PlannerCfg(num_candidates=8, horizon_s=0.2, label_iterations=1, seed=0), 4, 0, 1)
+    assert lab["finite"] and lab["robots"] == 4
+    assert lab["repeat_mse"] > 0 and lab["across_states_var"] > 0  # sampling: a second label is another draw

@@ -14,6 +14,7 @@ from rsl_rl.storage import RolloutStorage
 
 from fallrec.training.rl.policy import HeadOutput, PolicyCfg, PolicyHead
 from fallrec.training.rl.ppo import MoEPPO, update_normalization
+from fallrec.training.rl.presets import AlgoCfg
 
 
 def reference_update(alg: MoEPPO) -> dict[str, float]:
@@ -119,3 +120,35 @@ def test_estimator_grad_rows_change_only_which_rows_the_estimator_learns_from():
     for a, b in zip(g_full, g_split, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
     assert split.height.requires_grad
+
+
+def test_an_actor_normalizer_past_its_until_keeps_its_statistics_while_the_critics_learns():
+    alg = filled_ppo(actor_normalizer_until=32)  # filled_ppo sets the normalizers from one batch of 32 rows
+    actor = {k: v.clone() for k, v in alg.actor.obs_normalizer.state_dict().items()}
+    critic = {k: v.clone() for k, v in alg.critic.obs_normalizer.state_dict().items()}
+    weights = [p.detach().clone() for p in alg.actor.policy_parameters()]
+    alg.update()
+    assert all(torch.equal(v, actor[k]) for k, v in alg.actor.obs_normalizer.state_dict().items())
+    assert not torch.equal(alg.critic.obs_normalizer.state_dict()["_mean"], critic["_mean"])
+    assert any(not torch.equal(p, w) for p, w in zip(alg.actor.policy_parameters(), weights, strict=True))
+    with pytest.raises(ValueError, match="actor_normalizer_until"):
+        AlgoCfg(actor_normalizer_until=-1)
+
+
+def test_a_frozen_actor_leaves_the_policy_and_the_learning_rate_while_the_critic_learns():
+    alg = filled_ppo()
+    alg.actor_frozen = True
+    actor = [p.detach().clone() for p in alg.actor.policy_parameters()]
+    critic = [p.detach().clone() for p in alg.critic.parameters()]
+    estimator = [p.detach().clone() for p in alg.actor.estimator_parameters()]
+    lr = alg.learning_rate
+    alg.update()
+    assert all(torch.equal(p, w) for p, w in zip(alg.actor.policy_parameters(), actor, strict=True))
+    assert any(not torch.equal(p, w) for p, w in zip(alg.critic.parameters(), critic, strict=True))
+    assert any(not torch.equal(p, w) for p, w in zip(alg.actor.estimator_parameters(), estimator, strict=True))
+    assert alg.learning_rate == lr
+    alg.actor_frozen = False  # and it learns again
+    for _ in range(2):
+        alg.storage.step = alg.storage.num_transitions_per_env  # the same rollout, once more
+        alg.update()
+    assert any(not torch.equal(p, w) for p, w in zip(alg.actor.policy_parameters(), actor, strict=True))

@@ -127,7 +127,9 @@ def test_bad_recipes_are_refused_before_training(bad, message):
 
 def test_the_bc_recipe_is_the_default_one_with_a_warm_start(tmp_path):
     default, bc = load_recipe("default"), load_recipe("bc")
-    assert bc.phases == default.phases and bc.set == default.set and bc.preset == default.preset
+    assert bc.phases == default.phases and bc.preset == default.preset
+    assert bc.set == {**default.set, "algo.actor_warmup_iterations": 50, "algo.actor_normalizer_until": 0}
+    assert bc.phase_preset(0).algo.actor_warmup_iterations == 50
     assert default.warm_start is None and bc.warm_start.robots == 192 and bc.warm_start.seconds == 6.0
     assert bc.description != default.description
     assert recipe_from_dict(json.loads(json.dumps(bc.to_dict())), "bc") == bc  # as config.json stores it

@@ -676,3 +676,16 @@ def test_a_stage_with_a_fixed_learning_rate_starts_at_it_and_keeps_it(tmp_path):
     assert child.alg.optimizer.state_dict()["state"], "the optimizer moments still come from the parent"
     child.learn(4)
     assert child.alg.learning_rate == 1e-4
+
+
+def test_a_critic_warm_up_keeps_the_actor_for_its_iterations_then_trains_it(tmp_path):
+    preset = tiny_preset()
+    preset.algo.actor_warmup_iterations = 2
+    trainer = Trainer(preset, tmp_path, 8, 0, env_factory=fake_env_factory, export_on_finish=False)
+    start = [p.detach().clone() for p in trainer.alg.actor.policy_parameters()]
+    critic = [p.detach().clone() for p in trainer.alg.critic.parameters()]
+    trainer.learn(2)
+    assert all(torch.equal(p, w) for p, w in zip(trainer.alg.actor.policy_parameters(), start, strict=True))
+    assert any(not torch.equal(p, w) for p, w in zip(trainer.alg.critic.parameters(), critic, strict=True))
+    trainer.learn(3)
+    assert any(not torch.equal(p, w) for p, w in zip(trainer.alg.actor.policy_parameters(), start, strict=True))

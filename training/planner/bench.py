@@ -2,7 +2,9 @@
 
     1. default config, one robot, one trial per fallen posture: control steps/s and real-time factor of the
        planner (its compute alone, and with the env's own step), split into getting up and holding;
-    2. the teacher: cost of `label()` per labelled state, for a batch of env robots in fallen states;
+    2. the teacher: cost of `label()` per labelled state, for a batch of env robots in fallen states, and how far
+       two cold labels of the same states differ (a DAgger target's noise) against how far labels of different
+       states differ;
     3. --sweep: candidates x horizon vs success, time to stand and real-time factor (few trials each).
 
 Every trial is one robot alone (num_envs=1), so the real-time factor is the single-robot one, not a batch
@@ -112,7 +114,11 @@ def run_config(cfg: PlannerCfg, trials: int, seconds: float, randomize: bool, se
 
 
 def label_cost(cfg: PlannerCfg, robots: int, seed: int, nthread: int) -> dict:
-    """Teacher cost: label() of `robots` env robots in fallen states (cold start, the DAgger worst case)."""
+    """Teacher cost: label() of `robots` env robots in fallen states (cold start, the DAgger worst case); and its
+    agreement: a second cold label of the same states (label() does not step the env), as the mean squared
+    difference per action element, beside the variance of the labels across the robots (both in the action
+    space the env applies). A second label equal up to sampling noise would differ by ~0; independent draws of
+    one distribution differ by twice its variance."""
     env = make_env(robots, False, seed, nthread)
     ids = np.arange(robots)
     for k, posture in enumerate(FALLEN_POSTURES[:robots]):
@@ -124,11 +130,14 @@ def label_cost(cfg: PlannerCfg, robots: int, seed: int, nthread: int) -> dict:
         t0 = time.perf_counter()
         a = planner.label()
         wall = time.perf_counter() - t0
+        planner.reset()
+        b = planner.label()
     finally:
         planner.close()
         env.close()
     return {"robots": robots, "iterations": cfg.label_iterations, "ms_per_label": 1e3 * wall / robots,
-            "labels_per_s": robots / wall, "finite": bool(np.isfinite(a).all())}
+            "labels_per_s": robots / wall, "finite": bool(np.isfinite(a).all()),
+            "repeat_mse": float(np.mean((a - b) ** 2)), "across_states_var": float(a.var(axis=0).mean())}
 
 
 def _fmt(x, f: str = ".2f") -> str:
@@ -168,7 +177,9 @@ def main(argv: list[str] | None = None) -> dict:
     if args.label_robots:
         report["label"] = lab = label_cost(base, args.label_robots, args.seed, args.threads)
         print(f"{'teacher label()':>22}  {lab['robots']} robots, {lab['iterations']} iterations: "
-              f"{lab['ms_per_label']:.1f} ms per labelled state ({lab['labels_per_s']:.1f} labels/s)")
+              f"{lab['ms_per_label']:.1f} ms per labelled state ({lab['labels_per_s']:.1f} labels/s); a second "
+              f"cold label of the same states differs by {lab['repeat_mse']:.2f} (mean squared), labels of "
+              f"different states vary by {lab['across_states_var']:.2f}")
     if args.sweep:
         report["sweep"] = []
         for k in (int(x) for x in args.candidates.split(",")):

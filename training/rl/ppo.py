@@ -136,6 +136,9 @@ class MoEPPO(PPO):
         # act() and checkpoints always use the modules themselves.
         self._networks_fn: Callable[..., tuple[HeadOutput, torch.Tensor]] = self._networks
         self._compile_unproven = cfg.torch_compile  # True until a compiled mini-batch step has gone through
+        # Critic warm-up (AlgoCfg.actor_warmup_iterations; the trainer sets it per iteration): the update leaves
+        # the actor's policy parameters as they are and the learning rate where it is.
+        self.actor_frozen = False
         if cfg.torch_compile:
             self._networks_fn = torch.compile(self._networks)
 
@@ -155,6 +158,7 @@ class MoEPPO(PPO):
                         "init_std": policy_cfg.init_std, "std_range": policy_cfg.std_range,
                         "upright_scale": policy_cfg.upright_std_scale, "uprightness": policy_cfg.std_scale_uprightness}
         actor = MoEActorModel(obs, OBS_GROUPS, "actor", num_actions, policy_cfg, True, distribution)
+        actor.obs_normalizer.until = algo_cfg.actor_normalizer_until  # update_normalization honours it
         critic = MLPModel(obs, OBS_GROUPS, "critic", 1, critic_hidden, "elu", obs_normalization=True)
         storage_args = ("rl", num_envs, algo_cfg.num_steps_per_env, obs, [num_actions], device)
         if algo_cfg.reward_groups:
@@ -377,7 +381,7 @@ class MoEPPO(PPO):
         self.actor.last_output = head
         self.actor.update_distribution(head.actions, inputs.upright)  # no sample drawn: only log-probs are needed
         log_prob = self.actor.get_output_log_prob(batch.actions)
-        if self.desired_kl is not None and self.schedule == "adaptive":
+        if self.desired_kl is not None and self.schedule == "adaptive" and not self.actor_frozen:
             terms["kl"] = torch.tensor(self._adapt_learning_rate(batch, self.actor.output_distribution_params))
         terms["surrogate"], terms["value"] = self._ppo_loss(batch, values, log_prob, inputs.weight)
         if self.group_weights is not None:  # each critic's (unclipped) value loss, logged
@@ -411,6 +415,9 @@ class MoEPPO(PPO):
         for opt in optimizers:
             opt.zero_grad()
         loss.backward()
+        if self.actor_frozen:  # Adam skips a parameter without a gradient: no step, no moment update
+            for p in self.actor.policy_parameters():
+                p.grad = None
         if self.is_multi_gpu:
             self.reduce_parameters()  # averages actor (estimator included) and critic gradients
         for params in (self.actor.policy_parameters(), self.critic.parameters(), self.actor.estimator_parameters()):

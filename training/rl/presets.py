@@ -56,8 +56,24 @@ class AlgoCfg:
     # L2C2's interpolation weight u ~ U(l2c2_u_low, 1) (eq. 13: 0). HoST's smoothness loss mixes s + u (s' - s)
     # with u ~ U(-1, 1) (its rsl_rl/algorithms/ppo.py `update`), so it also extrapolates back from s.
     l2c2_u_low: float = 0.0
+    # The actor's observation normalizer stops learning once it has seen this many samples (rsl-rl's
+    # EmpiricalNormalization `until`); None: it learns from every rollout. 0 keeps the statistics it starts with:
+    # a warm start's, set from the clone's get-ups (rl/bc.py `fit`), so PPO moves the clone's weights, not the
+    # coordinates its inputs arrive in. The critic's normalizer always learns.
+    actor_normalizer_until: int | None = None
+    # Critic warm-up: iterations 1..K of a run (counted from iteration 0, a warm start's) update the critic and the
+    # height estimator only; the actor acts as it started and the adaptive-KL rule holds the learning rate. A
+    # clone's first PPO updates otherwise follow the advantages of a fresh critic.
+    actor_warmup_iterations: int = 0
 
     def __post_init__(self) -> None:
+        for name in ("actor_normalizer_until", "actor_warmup_iterations"):
+            value = getattr(self, name)
+            if name == "actor_normalizer_until" and value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"AlgoCfg.{name} must be a count >= 0" + (" or None" if "until" in name else "")
+                                 + f", got {value!r}")
         self.reward_groups = tuple(self.reward_groups)  # a saved config's JSON lists
         self.reward_group_weights = tuple(float(w) for w in self.reward_group_weights)
         if len(self.reward_groups) != len(self.reward_group_weights):
@@ -317,7 +333,8 @@ def describe_presets() -> str:
 SPEED_ONLY_ALGO_FIELDS = ("torch_compile",)
 # AlgoCfg fields added after runs were started, with the value such runs used: an older config reads as that.
 ADDED_ALGO_FIELDS = {"l2c2_fraction": 1.0, "overlap_collection": False, "reward_groups": (),
-                     "reward_group_weights": (), "l2c2_u_low": 0.0}
+                     "reward_group_weights": (), "l2c2_u_low": 0.0, "actor_normalizer_until": None,
+                     "actor_warmup_iterations": 0}
 
 
 def preset_identity(preset: Preset) -> dict[str, Any]:

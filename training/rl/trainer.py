@@ -413,6 +413,7 @@ class Trainer:
             self.worker.start(obs, self._env_step, self.preset.algo.num_steps_per_env)
         if late:
             self.alg.prepare_rollout(obs, late=True)
+        self.alg.actor_frozen = self.iteration < self.preset.algo.actor_warmup_iterations
         losses = self.alg.update()
         learn_s = time.perf_counter() - learn_start
         if prefetch:
