@@ -67,13 +67,13 @@ class AlgoCfg:
     actor_warmup_iterations: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("actor_normalizer_until", "actor_warmup_iterations"):
+        for name, may_be_none in (("actor_normalizer_until", True), ("actor_warmup_iterations", False)):
             value = getattr(self, name)
-            if name == "actor_normalizer_until" and value is None:
+            if value is None and may_be_none:
                 continue
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"AlgoCfg.{name} must be a count >= 0" + (" or None" if "until" in name else "")
-                                 + f", got {value!r}")
+                raise ValueError(f"AlgoCfg.{name} must be a count >= 0{' or None' if may_be_none else ''}, "
+                                 f"got {value!r}")
         self.reward_groups = tuple(self.reward_groups)  # a saved config's JSON lists
         self.reward_group_weights = tuple(float(w) for w in self.reward_group_weights)
         if len(self.reward_groups) != len(self.reward_group_weights):
