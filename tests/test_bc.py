@@ -19,7 +19,7 @@ from fallrec.training.rl import bc, dagger
 from fallrec.training.rl.policy import DeterministicPolicy
 from fallrec.training.rl.policy_io import TRAIN_FORMAT, CheckpointError, read_checkpoint
 from fallrec.training.rl.ppo import MoEPPO
-from fallrec.training.rl.presets import apply_overrides, get_preset
+from fallrec.training.rl.presets import apply_overrides, config_diff, get_preset, preset_identity
 from fallrec.training.rl.recipe import recipe_from_dict
 from fallrec.training.rl.train import _recipe_run, build_parser, resolve_run_args
 from fallrec.training.rl.trainer import Trainer, check_warm_start, run_recipe
@@ -206,9 +206,9 @@ def test_a_recipe_runs_its_phases_from_the_checkpoint(warm_start, tmp_path):
     assert json.loads((run / "config.json").read_text())["warm_start"] == latest["warm_start"]
     # The CLI accepts --init-from with a recipe for a warm start only, and not with --resume.
     parse = build_parser().parse_args
-    assert _recipe_run(parse(["--recipe", "default", "--init-from", str(warm_start), "--out", str(tmp_path / "x")]))
+    assert _recipe_run(parse(["--recipe", "scratch", "--init-from", str(warm_start), "--out", str(tmp_path / "x")]))
     with pytest.raises(CheckpointError, match="a recipe starts from a warm start"):
-        _recipe_run(parse(["--recipe", "default", "--init-from", str(run / "checkpoints" / "latest.pt"),
+        _recipe_run(parse(["--recipe", "scratch", "--init-from", str(run / "checkpoints" / "latest.pt"),
                            "--out", str(tmp_path / "y")]))
     with pytest.raises(ValueError, match="only --resume"):
         _recipe_run(parse(["--resume", "--init-from", str(warm_start), "--out", str(run)]))
@@ -454,7 +454,7 @@ def test_the_dagger_checkpoint_is_a_warm_start(dagger_run, tmp_path):
     assert torch.allclose(data["alg"]["actor_state_dict"]["distribution.std_param"],
                           torch.full((10,), preset.policy.init_std))
     check_warm_start(out)  # the recipe path (fallrec-train --recipe R --init-from)
-    assert _recipe_run(build_parser().parse_args(["--recipe", "default", "--init-from", str(out), "--out",
+    assert _recipe_run(build_parser().parse_args(["--recipe", "scratch", "--init-from", str(out), "--out",
                                                   str(tmp_path / "x")]))
     trainer = Trainer(preset, tmp_path / "child", 8, 2, env_factory=fake_env_factory, export_on_finish=False,
                       init_from=out, console=Console(quiet=True))
@@ -466,6 +466,21 @@ def test_the_dagger_checkpoint_is_a_warm_start(dagger_run, tmp_path):
     assert json.loads((tmp_path / "child" / "config.json").read_text())["warm_start"]["method"] == "dagger"
     # ... and a DAgger checkpoint is an --init of another DAgger run
     assert dagger.read_init(out, preset)["warm_start"]["method"] == "dagger"
+
+
+def test_dagger_takes_the_warm_starts_own_preset_when_none_is_named(dagger_run, tmp_path):
+    # A recipe run's clone is fitted on a phase preset (e.g. "bc:learn") that --preset cannot name.
+    preset, _, init, _, _, _, _, _ = dagger_run
+    data = torch.load(init, weights_only=False)
+    data["run"]["preset"]["name"] = "bc:learn"
+    torch.save(data, tmp_path / "phase.pt")
+    got = bc.init_preset(tmp_path / "phase.pt")
+    assert got.name == "bc:learn"
+    assert config_diff(preset_identity(got), {**preset_identity(preset), "name": "bc:learn"}) == []
+    assert dagger.read_init(tmp_path / "phase.pt", got)["iteration"] == 0
+    (tmp_path / "text.pt").write_text("not a checkpoint")
+    with pytest.raises(bc.BCError, match="--init: "):
+        bc.init_preset(tmp_path / "text.pt")
 
 
 def test_bad_dagger_inputs_are_named_in_one_line(dagger_run, tmp_path, capsys):

@@ -203,6 +203,6 @@ def test_a_preset_runs_check_is_kept_in_its_config_and_resumed_with_it(tmp_path)
 def test_a_recipe_refuses_the_check_flags(tmp_path, capsys, flags):
     from fallrec.training.rl.train import main
 
-    assert main(["--recipe", "default", "--out", str(tmp_path), *flags]) == 2
+    assert main(["--recipe", "scratch", "--out", str(tmp_path), *flags]) == 2
     assert f"{flags[0]}: a recipe sets every phase's settings" in capsys.readouterr().out
     assert not (tmp_path / "config.json").exists()

@@ -17,6 +17,7 @@ from test_train import tb_scalars
 
 from fallrec.training.rl.policy_io import read_checkpoint
 from fallrec.training.rl.recipe import (
+    DEFAULT_RECIPE,
     EndCondition,
     Phase,
     PhaseProgress,
@@ -84,16 +85,16 @@ def progress_lines(console: Console) -> list[str]:
 
 
 def test_every_shipped_recipe_loads_and_help_lists_them():
-    assert "default" in recipe_names()
+    assert {"bc", "scratch"} <= set(recipe_names())
     for name in recipe_names():
         recipe = load_recipe(name)
         assert recipe.phases and all(recipe.phase_envs(i) > 0 for i in range(len(recipe.phases)))
     text = build_parser().format_help()
-    assert "recipes (" in text and "default (default):" in text
+    assert "recipes (" in text and "bc (default):" in text and "scratch:" in text
 
 
-def test_default_recipe_phases_carry_the_lineage_settings():
-    recipe = load_recipe("default")
+def test_scratch_recipe_phases_carry_the_lineage_settings():
+    recipe = load_recipe("scratch")
     names = [p.name for p in recipe.phases]
     assert names == ["learn", "polish", "replay", "settle"]
     first, last = recipe.phase_preset(0), recipe.phase_preset(len(names) - 1)
@@ -125,13 +126,14 @@ def test_bad_recipes_are_refused_before_training(bad, message):
         recipe_from_dict(bad, "bad")
 
 
-def test_the_bc_recipe_is_the_default_one_with_a_warm_start(tmp_path):
-    default, bc = load_recipe("default"), load_recipe("bc")
-    assert bc.phases == default.phases and bc.preset == default.preset
-    assert bc.set == {**default.set, "algo.actor_warmup_iterations": 50, "algo.actor_normalizer_until": 0}
+def test_the_default_recipe_is_the_scratch_one_with_a_warm_start(tmp_path):
+    assert DEFAULT_RECIPE == "bc"
+    scratch, bc = load_recipe("scratch"), load_recipe("bc")
+    assert bc.phases == scratch.phases and bc.preset == scratch.preset
+    assert bc.set == {**scratch.set, "algo.actor_warmup_iterations": 50, "algo.actor_normalizer_until": 0}
     assert bc.phase_preset(0).algo.actor_warmup_iterations == 50
-    assert default.warm_start is None and bc.warm_start.robots == 192 and bc.warm_start.seconds == 6.0
-    assert bc.description != default.description
+    assert scratch.warm_start is None and bc.warm_start.robots == 192 and bc.warm_start.seconds == 6.0
+    assert bc.description != scratch.description
     assert recipe_from_dict(json.loads(json.dumps(bc.to_dict())), "bc") == bc  # as config.json stores it
     loop = tmp_path / "loop.toml"
     loop.write_text('extends = "nope"\n')

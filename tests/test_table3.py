@@ -5,6 +5,7 @@ recipe (Recipe.max_samples) that ends a run in whichever phase it is."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -14,7 +15,7 @@ from test_recipe import TINY, probe_env, progress_lines
 
 from fallrec.training.rl import table3
 from fallrec.training.rl.policy_io import load_policy, read_checkpoint
-from fallrec.training.rl.recipe import RecipeError, load_recipe
+from fallrec.training.rl.recipe import CLONE_START_FIELDS, RecipeError, load_recipe
 from fallrec.training.rl.trainer import run_recipe
 
 # tiny.toml: phase 1 runs 8 robots x 8 steps = 64 samples per iteration for 5 iterations, phase 2 16 x 8 = 128.
@@ -76,6 +77,12 @@ def test_the_table3_campaign_trains_resumes_evaluates_and_reports(tmp_path):
     assert json.loads((tmp_path / "report" / f"table3_{BUDGET}.json").read_text())["schema"] == table3.SCHEMA
     page = (tmp_path / "report" / f"table3_{BUDGET}.html").read_text()
     assert "Table III at" in page and "plotly.min.js" in page and (tmp_path / "report" / "plotly.min.js").is_file()
+    # A finished row's claim needs its policy.pt and table3_row.json only (git keeps no latest.pt of it).
+    shutil.rmtree(tmp_path / "runs" / str(BUDGET) / "ours" / "checkpoints")
+    again = table3.run(table3.Table3Cfg(**{**vars(cfg), "resume": True, "train": False, "evaluate": False}),
+                       fake_env_factory, quiet, progress=False)
+    ours = {r["row"]: r for r in again["rows"]}["ours"]
+    assert ours["not_trained"] is None and (ours["samples"], ours["iterations"]) == (5 * 64 + 2 * 128, 7)
 
 
 def test_rows_and_budgets_are_checked_before_training(tmp_path):
@@ -98,7 +105,10 @@ def test_a_cloning_recipe_records_once_per_recording_env_and_host_starts_fresh(t
     from fallrec.training.rl import bc
 
     recipe = tmp_path / "tinybc.toml"
-    recipe.write_text(TINY.read_text() + "\n[warm_start]\nrobots = 8\nseconds = 1.0\nepochs = 1\n")
+    # ... with the clone's start settings as recipes/bc.toml has them (here a one-iteration critic warm-up)
+    text = TINY.read_text().replace('"env.episode_s" = 0.5 }', '"env.episode_s" = 0.5, '
+                                    '"algo.actor_warmup_iterations" = 1, "algo.actor_normalizer_until" = 0 }')
+    recipe.write_text(text + "\n[warm_start]\nrobots = 8\nseconds = 1.0\nepochs = 1\n")
     recorded = []
 
     def record(preset, robots, seconds, seed, hold_s, log=None):  # the planner's get-ups: synthetic here
@@ -121,7 +131,14 @@ def test_a_cloning_recipe_records_once_per_recording_env_and_host_starts_fresh(t
     host = json.loads((budget / "host" / table3.STATUS_FILE).read_text())
     assert host["state"] == "finished" and host["warm_start"].startswith("fresh networks: preset")
     assert not (budget / "host" / "warm_start").exists()
-    assert json.loads((budget / "host" / "config.json").read_text())["recipe"]["warm_start"] is None
+    host_recipe = json.loads((budget / "host" / "config.json").read_text())["recipe"]
+    assert host_recipe["warm_start"] is None
+    # a random actor is neither frozen nor left with unnormalized inputs: host drops what serves a clone only
+    ours_algo = json.loads((budget / "ours" / "config.json").read_text())["run"]["preset"]["algo"]
+    host_algo = json.loads((budget / "host" / "config.json").read_text())["run"]["preset"]["algo"]
+    assert (ours_algo["actor_warmup_iterations"], ours_algo["actor_normalizer_until"]) == (1, 0)
+    assert (host_algo["actor_warmup_iterations"], host_algo["actor_normalizer_until"]) == (0, None)
+    assert not any(k in host_recipe["set"] for k in CLONE_START_FIELDS)
     md = table3.summary_markdown({"budget_samples": BUDGET, "recipe": str(recipe), "base": "cpu", "runs": "r",
                                   "trials": 0, "eval_seed": 0,
                                   "rows": [{**table3.row_facts(cfg, r, True), "success": None, "vs_ours": None}

@@ -14,7 +14,7 @@
     out:    a training checkpoint at iteration 0 (policy_io.TRAIN_FORMAT): the clone, a fresh critic and fresh
             optimizers, the action std at the preset's init_std, no env state, and a `warm_start` field saying where
             it came from. `fallrec-train --init-from bc.pt --out runs/Y` trains the preset from it, and
-            `fallrec-train --recipe default --init-from bc.pt --out runs/Y` runs a recipe's phases from it.
+            `fallrec-train --recipe bc --init-from bc.pt --out runs/Y` runs a recipe's phases from it.
 
     dagger: rl/dagger.py's rounds from a warm start: the clone drives (the planner, per robot with probability beta),
             the planner's label() labels every K-th state; the rows (one get-up per robot, label as action) join the
@@ -53,9 +53,16 @@ from tensordict import TensorDict
 from fallrec.training.planner import PlannerCfg, PredictiveSampler
 from fallrec.training.rl import aux_losses, dagger
 from fallrec.training.rl.export import default_env_factory
-from fallrec.training.rl.policy_io import FORMAT_VERSION, TRAIN_FORMAT, CheckpointError, atomic_save, load_state_checked
+from fallrec.training.rl.policy_io import (
+    FORMAT_VERSION,
+    TRAIN_FORMAT,
+    CheckpointError,
+    atomic_save,
+    load_state_checked,
+    read_checkpoint,
+)
 from fallrec.training.rl.ppo import HEIGHT_KEY, OBS_GROUPS, MoEPPO
-from fallrec.training.rl.presets import Preset, get_preset, preset_identity
+from fallrec.training.rl.presets import Preset, get_preset, preset_from_dict, preset_identity, with_added_fields
 from fallrec.training.sim.config import EnvCfg, env_cfg_from_overrides
 from fallrec.training.sim.env import FallRecoveryEnv
 from fallrec.training.sim.resets import FALLEN_POSTURES
@@ -594,6 +601,17 @@ def dagger_to_checkpoint(data_path: str | Path, init_path: str | Path, preset: P
 # --------------------------------------------------------------------------------------------------- CLI
 
 
+def init_preset(path: str | Path) -> Preset:
+    """The preset a warm start's checkpoint records (a recipe run's phase preset has no name --preset knows)."""
+    try:
+        run = read_checkpoint(path, TRAIN_FORMAT).get("run")
+    except CheckpointError as err:
+        raise BCError(f"--init: {err}") from None
+    if not isinstance(run, dict) or "preset" not in run:
+        raise BCError(f"--init {path}: no run config with a preset in this checkpoint; name one with --preset")
+    return preset_from_dict(with_added_fields(run)["preset"])
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m fallrec.training.rl.bc", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -615,7 +633,8 @@ def build_parser() -> argparse.ArgumentParser:
                                         "refits on the union; write a warm-start training checkpoint")
     dag.add_argument("--data", required=True, help="the .npz the labelled rows join (from record, or --save-data)")
     dag.add_argument("--init", required=True, help="the warm start whose clone drives round 1 (from fit or dagger)")
-    dag.add_argument("--preset", default="cpu", help="whose env and actor (default cpu): data and init must fit it")
+    dag.add_argument("--preset", help="whose env and actor; data and init must fit it (default: the preset --init "
+                                      "was fitted on, as its checkpoint records it, e.g. a recipe run's bc:learn)")
     dag.add_argument("--out", required=True, help="the training checkpoint to write, e.g. runs/X/dagger.pt")
     dag.add_argument("--rounds", type=int, default=dagger.DaggerCfg.rounds)
     dag.add_argument("--robots", type=int, default=dagger.DaggerCfg.robots, help="per round, postures in turn")
@@ -643,7 +662,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        preset = get_preset(args.preset)
+        preset = get_preset(args.preset) if args.preset else init_preset(args.init)
         if args.command in ("fit", "dagger"):
             if args.torch_threads < 1:
                 raise BCError(f"--torch-threads must be >= 1, got {args.torch_threads}")
@@ -669,13 +688,13 @@ def main(argv: list[str] | None = None) -> int:
             fit = FitCfg(args.epochs, args.batch_size, args.lr, args.validation, args.seed)
             path, _ = dagger_to_checkpoint(args.data, args.init, preset, args.out, cfg, fit, nthread=args.threads,
                                            save_data=args.save_data)
-            print(f"wrote {path}: continue with `fallrec-train --recipe default --init-from {path} --out runs/NAME`, "
+            print(f"wrote {path}: continue with `fallrec-train --recipe bc --init-from {path} --out runs/NAME`, "
                   f"or evaluate the clone with `fallrec-eval --checkpoint {path}`")
         else:
             cfg = FitCfg(args.epochs, args.batch_size, args.lr, args.validation, args.seed)
             path, _ = fit_to_checkpoint(args.data, preset, args.out, cfg)
             print(f"wrote {path}: continue with `fallrec-train --init-from {path} --out runs/NAME` (preset "
-                  f"{preset.name}) or `fallrec-train --recipe default --init-from {path} --out runs/NAME`")
+                  f"{preset.name}) or `fallrec-train --recipe bc --init-from {path} --out runs/NAME`")
     except (BCError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -45,7 +45,11 @@ from fallrec.training.rl.check import CheckCfg
 from fallrec.training.rl.presets import Preset, apply_overrides, get_preset, preset_identity, staged_preset
 
 RECIPE_DIR = Path(__file__).resolve().parent / "recipes"
-DEFAULT_RECIPE = "default"
+DEFAULT_RECIPE = "bc"
+# Settings that serve a cloned actor only (docs/training.md, "Critic warm-up"): the critic trains alone first, and
+# the actor's observation normalizer keeps the clone's statistics. From fresh networks they would freeze a random
+# actor and leave its inputs unnormalized, so a recipe that starts without its clone drops them (from_fresh_networks).
+CLONE_START_FIELDS = ("algo.actor_warmup_iterations", "algo.actor_normalizer_until")
 
 
 class RecipeError(ValueError):
@@ -129,6 +133,15 @@ class Recipe:
         apply_overrides(preset, dict(phase.set))
         preset.name = f"{self.name}:{phase.name}" + (f"@{self.preset}" if self.rebased else "")
         return preset
+
+    def from_fresh_networks(self) -> Recipe:
+        """This recipe without its warm start and without the settings that only serve a clone
+        (CLONE_START_FIELDS): for a preset the planner cannot be recorded for (Table III's host row)."""
+        def drop(fields: dict[str, Any]) -> dict[str, Any]:
+            return {k: v for k, v in fields.items() if k not in CLONE_START_FIELDS}
+
+        return dataclasses.replace(self, warm_start=None, set=drop(self.set),
+                                   phases=tuple(dataclasses.replace(p, set=drop(p.set)) for p in self.phases))
 
     def phase_envs(self, index: int) -> int:
         return self.phases[index].num_envs or get_preset(self.preset).num_envs

@@ -24,7 +24,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as fallrec-train (train.py): before torch loads libgomp
 
 import argparse  # noqa: E402
-import dataclasses
 import html
 import json
 import shutil
@@ -117,7 +116,7 @@ def row_recipe(cfg: Table3Cfg, row: Row) -> Recipe:
     if saved is None:
         recipe = load_recipe(cfg.recipe).with_base(preset=row.preset, max_samples=cfg.budget_samples)
         if recipe.warm_start is not None and warm_start_refusal(recipe) is not None:
-            recipe = dataclasses.replace(recipe, warm_start=None)  # HoST: its own method, from fresh networks
+            recipe = recipe.from_fresh_networks()  # HoST: its own method, from fresh networks
         return recipe
     recipe = recipe_from_dict(saved, saved["name"])
     if (recipe.preset, recipe.max_samples) != (row.preset, cfg.budget_samples):
@@ -179,7 +178,10 @@ def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console,
             share_recording(cfg, recipe, run, console)
         run_recipe(recipe, run, cfg.seed, cfg.device, resume=(run / "config.json").is_file(),
                    env_factory=env_factory, console=console, progress=progress, torch_compile=cfg.torch_compile)
-        status.update(state="finished")
+        final = read_checkpoint(run / "checkpoints" / "latest.pt", TRAIN_FORMAT)
+        # kept here too, so that a finished row's claim needs only its policy.pt and this file (runs/table3 keeps
+        # the latest.pt of an unfinished row only)
+        status.update(state="finished", samples=final.get("total_samples"), iterations=final.get("iteration"))
     except Exception as err:  # the campaign goes on with the next row; the report says why this one is missing
         status.update(state="failed", error=f"{type(err).__name__}: {err}")
         console.print(f"[red]table3: {row.name} failed:[/red] {status['error']}")
@@ -206,7 +208,8 @@ def row_facts(cfg: Table3Cfg, row: Row, selected: bool) -> dict:
     latest = run / "checkpoints" / "latest.pt"
     ckpt = read_checkpoint(latest, TRAIN_FORMAT) if latest.is_file() else {}
     facts = {"row": row.name, "preset": row.preset, "section": row.section, "description": row.description,
-             "run": str(run), "samples": ckpt.get("total_samples"), "iterations": ckpt.get("iteration"),
+             "run": str(run), "samples": ckpt.get("total_samples", status.get("samples")),
+             "iterations": ckpt.get("iteration", status.get("iterations")),
              "train_wall_s": sum(s["wall_s"] for s in status.get("sessions", [])),
              "train_cpu_s": sum(s["cpu_s"] for s in status.get("sessions", [])),
              "warm_start": status.get("warm_start")}

@@ -2,10 +2,10 @@
 (recipe.py, recipes/*.toml) from scratch; --preset trains one preset, --init-from continues a checkpoint under a
 stage, --export and --average write files from checkpoints.
 
-    fallrec-train --out runs/r                                   # the default recipe, every phase, unattended
+    fallrec-train --out runs/r                                   # the default recipe (bc), every phase, unattended
     fallrec-train --out runs/r --resume                          # after a crash or kill -9: inside its phase
     fallrec-train --preset cpu --iterations 1500 --out runs/cpu0  # one preset
-    fallrec-train --recipe default --init-from runs/bc/bc.pt --out runs/r   # from a warm start (rl/bc.py)
+    fallrec-train --recipe bc --init-from runs/bc/bc.pt --out runs/r   # from a warm start of your own (rl/bc.py)
     torchrun --nproc_per_node=2 -m fallrec.training.rl.train --preset cpu --out runs/ddp   # gloo on CPU
 """
 
