@@ -74,6 +74,9 @@ def test_the_table3_campaign_trains_resumes_evaluates_and_reports(tmp_path):
     assert [c["source"] for c in doc["eval"]["checkpoints"]] == [rows["ours"]["policy"], rows["host"]["policy"]]
     md = (tmp_path / "report" / f"table3_{BUDGET}.md").read_text()
     assert "not trained: not started" in md and "McNemar p" in md and md.count("## fallrec-eval") == 1
+    assert set(table3.PAPER_SUCCESS) == set(table3.ROWS)  # every row faces the paper's figure
+    ours_line = next(x for x in md.splitlines() if x.startswith("| ours ("))
+    assert ours_line.endswith("| 99.62±0.31 |") and "| 73.49±0.62 |" in md
     assert json.loads((tmp_path / "report" / f"table3_{BUDGET}.json").read_text())["schema"] == table3.SCHEMA
     page = (tmp_path / "report" / f"table3_{BUDGET}.html").read_text()
     assert "Table III at" in page and "plotly.min.js" in page and (tmp_path / "report" / "plotly.min.js").is_file()

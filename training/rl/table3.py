@@ -45,6 +45,12 @@ from fallrec.training.sim.robot import ASSETS_DIR
 # Table III's rows, ours first: the paired reference.
 ROWS = ("ours", "host", "mlp-wide", "mlp", "experts2", "experts4", "experts8", "no-height", "no-cnn", "no-aux",
         "no-phi", "no-adaptive")
+# The paper's Table III success (%, mean ± s.d., 4000 trials each) for the row that matches ours; the paper gives no
+# MLP size, so both MLP rows face its one "w/o MoE" figure.
+PAPER_SUCCESS = {"ours": (99.62, 0.31), "host": (73.49, 0.62), "mlp-wide": (80.17, 0.49), "mlp": (80.17, 0.49),
+                 "experts2": (81.45, 0.35), "experts4": (92.17, 0.49), "experts8": (99.55, 0.35),
+                 "no-height": (92.88, 0.52), "no-cnn": (94.71, 0.57), "no-aux": (95.46, 0.60),
+                 "no-phi": (98.37, 0.55), "no-adaptive": (98.76, 0.58)}
 SCHEMA = "fallrec-table3/1"
 STATUS_FILE = "table3_row.json"
 
@@ -272,17 +278,19 @@ def _cells(r: dict) -> list[str]:
         return "-" if value is None else format(value, spec)
 
     label = f"{r['row']} ({r['description']})"
+    paper = PAPER_SUCCESS.get(r["row"])
+    paper = "-" if paper is None else f"{paper[0]:.2f}±{paper[1]:.2f}"
     if r["not_trained"]:
-        return [label, r["preset"], f"not trained: {r['not_trained']}", "", "", "", "", "", ""]
+        return [label, r["preset"], f"not trained: {r['not_trained']}", "", "", "", "", "", "", paper]
     s, p = r["success"], r["vs_ours"]
     success = "-" if s is None or s.get("mean") is None else f"{s['mean']:.2f}±{num(s.get('spread'), '.2f')}"
     diff = "-" if p is None else f"{p['difference']:+.2f} ± {num(p['spread'], '.2f')}"
     return [label, r["preset"], f"{r['samples']:,}", str(r["iterations"]), f"{r['train_wall_s'] / 3600:.2f}",
-            f"{r['actor_parameters']:,}", success, diff, "-" if p is None else f"{p['mcnemar_p']:.3g}"]
+            f"{r['actor_parameters']:,}", success, diff, "-" if p is None else f"{p['mcnemar_p']:.3g}", paper]
 
 
 HEADER = ["Row", "Preset", "Samples", "Iterations", "Training (h, wall)", "Actor parameters", "Success (%)",
-          "vs ours (points)", "McNemar p"]
+          "vs ours (points)", "McNemar p", "Paper: success (%)"]
 
 
 def summary_markdown(doc: dict) -> str:
@@ -292,7 +300,9 @@ def summary_markdown(doc: dict) -> str:
              f"`{doc['runs']}`, each ended before an iteration that would pass the budget; the trained rows "
              f"evaluated together by fallrec-eval on the same {doc['trials']} trials (seed {doc['eval_seed']}). "
              "vs ours: the row's success minus ours on the same trials, ± its standard error over trials; p: "
-             "McNemar's exact test on the trials only one of the two succeeded in. fallrec-eval's sections below "
+             "McNemar's exact test on the trials only one of the two succeeded in. Paper: the matching row of the "
+             "paper's Table III (its full training, 4000 trials; its MLP's size is not given). fallrec-eval's "
+             "sections below "
              "name each row by its policy's preset, `<recipe>:<phase>@<row preset>`.", "",
              "| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
