@@ -349,6 +349,32 @@ def test_resume_under_a_revised_recipe_continues_and_keeps_the_old_one_on_record
     assert revision["iteration"] == 4 and revision["recipe"]["phases"][0]["iterations"] == 8
 
 
+def test_a_revision_reopens_a_phase_after_the_next_one_began_and_saved_nothing(tmp_path):
+    """Stopped in the next phase's first iteration (config.json names it, no checkpoint holds it): a revision that
+    raises the ended phase's cap continues that phase from its last checkpoint, then runs the next one."""
+    phases = ({"name": "first", "num_envs": 8, "iterations": 3}, {"name": "second", "num_envs": 16, "iterations": 2})
+    old = recipe_from_dict(small_recipe(*phases), "small")
+    steps = SMALL["algo.num_steps_per_env"]
+    with pytest.raises(RuntimeError, match="power cut"):
+        run_recipe(old, tmp_path, env_factory=crash_at_step(3 * steps + 1), console=Console(record=True),
+                   progress=False)
+    assert json.loads((tmp_path / "config.json").read_text())["phase"]["index"] == 1
+    new = recipe_from_dict(small_recipe({**phases[0], "iterations": 5}, phases[1]), "small")
+    console = Console(record=True, width=400)
+    run_recipe(new, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
+    lines = progress_lines(console)
+    assert [int(x.split()[1]) for x in lines] == [4, 5, 6, 7]
+    assert all("phase 1/2 first" in x for x in lines[:2]) and all("phase 2/2 second" in x for x in lines[2:])
+    # without the revision the same stop resumes inside the next phase, as before
+    other = tmp_path / "other"
+    with pytest.raises(RuntimeError, match="power cut"):
+        run_recipe(old, other, env_factory=crash_at_step(3 * steps + 1), console=Console(record=True),
+                   progress=False)
+    console = Console(record=True, width=400)
+    run_recipe(old, other, resume=True, env_factory=probe_env, console=console, progress=False)
+    assert [int(x.split()[1]) for x in progress_lines(console)] == [4, 5]
+
+
 def test_recipe_update_is_checked_before_training(tmp_path):
     path = tmp_path / "rev.toml"
     path.write_text(TINY.read_text())

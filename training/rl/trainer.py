@@ -238,7 +238,13 @@ class Trainer:
             if not config_path.is_file():
                 raise CheckpointError(f"{self.out}: nothing to resume (no config.json)")
             saved = json.loads(config_path.read_text())
-            mismatch = config_diff(with_added_fields(saved.get("run", {})), self.run_config)
+            begun = (saved.get("phase") or {}).get("index")
+            # A recipe run stopped before the first checkpoint of a phase it began: config.json names that phase,
+            # and a revision (--recipe-update) has reopened the one before it. What trained is then the latest
+            # checkpoint's settings, which _load_latest compares.
+            reopened = (self.recipe is not None and begun is not None and begun > self.phase_index
+                        and (self.ckpt_dir / "latest.pt").is_file())
+            mismatch = [] if reopened else config_diff(with_added_fields(saved.get("run", {})), self.run_config)
             if mismatch:
                 raise CheckpointError(f"{config_path}: the run was started with different settings: {mismatch}")
             self.init_from = saved.get("init_from")
