@@ -147,3 +147,27 @@ def test_a_cloning_recipe_records_once_per_recording_env_and_host_starts_fresh(t
                                   "rows": [{**table3.row_facts(cfg, r, True), "success": None, "vs_ours": None}
                                            for r in table3.table_rows("cpu", cfg.rows)]})
     assert "- ours: a clone of the planner's get-ups" in md and "- host: fresh networks" in md
+
+
+def test_a_killed_campaign_keeps_the_rows_session_time_and_resumes_it(tmp_path, monkeypatch, capsys):
+    """`kill` (SIGTERM) mid-row: the row's status says running and holds the session's training time (the report's
+    time column), and main exits 130 with a line that says how to go on."""
+    import os
+    import signal
+
+    cfg_args = ["--budget-samples", str(BUDGET), "--recipe", str(TINY), "--rows", "ours", "--out", str(tmp_path),
+                "--no-eval", "--no-compile"]
+
+    def killed(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)  # as `kill PID` would, while the row trains
+        raise AssertionError("SIGTERM did not stop the row")
+
+    monkeypatch.setattr(table3, "run_recipe", killed)
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        assert table3.main(cfg_args) == 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert "--resume" in capsys.readouterr().out
+    status = json.loads((tmp_path / str(BUDGET) / "ours" / table3.STATUS_FILE).read_text())
+    assert status["state"] == "running" and len(status["sessions"]) == 1 and status["sessions"][0]["wall_s"] > 0

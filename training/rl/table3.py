@@ -27,6 +27,7 @@ import argparse  # noqa: E402
 import html
 import json
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -217,7 +218,7 @@ def row_facts(cfg: Table3Cfg, row: Row, selected: bool) -> dict:
              "run": str(run), "samples": ckpt.get("total_samples", status.get("samples")),
              "iterations": ckpt.get("iteration", status.get("iterations")),
              "train_wall_s": sum(s["wall_s"] for s in status.get("sessions", [])),
-             "train_cpu_s": sum(s["cpu_s"] for s in status.get("sessions", [])),
+             "train_cpu_s": sum(s.get("cpu_s") or 0.0 for s in status.get("sessions", [])),
              "warm_start": status.get("warm_start")}
     trained = status.get("state") == "finished" and (run / "policy.pt").is_file()
     if trained:
@@ -421,6 +422,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt  # unwinds through train_row's `finally`, which records the session
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console = Console()
@@ -435,7 +440,11 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(args.threads or default_num_threads())
         torch.set_flush_denormal(True)
+        signal.signal(signal.SIGTERM, _interrupt)  # `kill`: the row's status and training time are written first
         doc = run(cfg, console=console)
+    except KeyboardInterrupt:
+        console.print("table3: stopped; the rows so far are kept, `--resume` goes on with them")
+        return 130
     except (ValueError, FileExistsError) as err:
         console.print(f"[red]error:[/red] {err}")
         return 2
