@@ -142,7 +142,7 @@ def test_the_default_recipe_is_the_scratch_one_with_a_warm_start(tmp_path):
 
 
 def test_unknown_recipe_and_bad_toml_name_the_problem(tmp_path):
-    with pytest.raises(RecipeError, match="unknown recipe 'nope'; recipes: .*default"):
+    with pytest.raises(RecipeError, match="unknown recipe 'nope'; recipes: .*scratch"):
         load_recipe("nope")
     broken = tmp_path / "broken.toml"
     broken.write_text("phases = [")
