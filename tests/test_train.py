@@ -28,6 +28,7 @@ from fallrec.training.rl.presets import (
     get_preset,
     preset_names,
     preset_to_dict,
+    saved_preset,
 )
 from fallrec.training.rl.train import build_parser, main, resolve_run_args
 from fallrec.training.rl.trainer import IterationTimes, Trainer
@@ -689,3 +690,12 @@ def test_a_critic_warm_up_keeps_the_actor_for_its_iterations_then_trains_it(tmp_
     assert any(not torch.equal(p, w) for p, w in zip(trainer.alg.critic.parameters(), critic, strict=True))
     trainer.learn(3)
     assert any(not torch.equal(p, w) for p, w in zip(trainer.alg.actor.policy_parameters(), start, strict=True))
+
+
+def test_saved_preset_fills_in_later_fields_and_names_a_checkpoint_without_run_settings():
+    run = {"preset": preset_to_dict(get_preset("cpu"))}
+    del run["preset"]["algo"]["actor_warmup_iterations"]  # a run saved before the field existed
+    assert saved_preset(run, "old.pt").algo.actor_warmup_iterations == 0
+    for missing in ({}, None, {"num_envs": 8}):
+        with pytest.raises(CheckpointError, match="x.pt: no run settings"):
+            saved_preset(missing, "x.pt")

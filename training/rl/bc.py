@@ -62,7 +62,7 @@ from fallrec.training.rl.policy_io import (
     read_checkpoint,
 )
 from fallrec.training.rl.ppo import HEIGHT_KEY, OBS_GROUPS, MoEPPO
-from fallrec.training.rl.presets import Preset, get_preset, preset_from_dict, preset_identity, with_added_fields
+from fallrec.training.rl.presets import Preset, get_preset, preset_identity, saved_preset
 from fallrec.training.sim.config import EnvCfg, env_cfg_from_overrides
 from fallrec.training.sim.env import FallRecoveryEnv
 from fallrec.training.sim.resets import FALLEN_POSTURES
@@ -604,12 +604,9 @@ def dagger_to_checkpoint(data_path: str | Path, init_path: str | Path, preset: P
 def init_preset(path: str | Path) -> Preset:
     """The preset a warm start's checkpoint records (a recipe run's phase preset has no name --preset knows)."""
     try:
-        run = read_checkpoint(path, TRAIN_FORMAT).get("run")
+        return saved_preset(read_checkpoint(path, TRAIN_FORMAT).get("run"), path)
     except CheckpointError as err:
-        raise BCError(f"--init: {err}") from None
-    if not isinstance(run, dict) or "preset" not in run:
-        raise BCError(f"--init {path}: no run config with a preset in this checkpoint; name one with --preset")
-    return preset_from_dict(with_added_fields(run)["preset"])
+        raise BCError(f"--init: {err}; name a preset with --preset") from None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,14 +11,13 @@ from typing import Any
 
 from fallrec.training.rl.policy_io import (
     TRAIN_FORMAT,
-    CheckpointError,
     export_onnx,
     load_state_checked,
     read_checkpoint,
     save_policy,
 )
 from fallrec.training.rl.ppo import MoEPPO
-from fallrec.training.rl.presets import Preset, preset_from_dict, with_added_fields
+from fallrec.training.rl.presets import Preset, saved_preset
 from fallrec.training.sim.config import env_cfg_from_overrides
 
 
@@ -171,10 +170,7 @@ def export_checkpoint(checkpoint: str | os.PathLike, out_dir: str | os.PathLike,
     """Write policy.pt and policy.onnx of a training checkpoint (any model_<it>.pt) into out_dir, as its run
     would have on finishing there; the networks and metadata come from the checkpoint's own run settings."""
     data = read_checkpoint(checkpoint, TRAIN_FORMAT)
-    run = with_added_fields(data.get("run", {}))
-    if "preset" not in run:
-        raise CheckpointError(f"{checkpoint}: no run settings in this checkpoint")
-    preset = preset_from_dict(run["preset"])
+    preset = saved_preset(data.get("run"), checkpoint)
     env = env_factory(env_cfg_from_overrides(preset.env_overrides), 1, 0)
     try:
         alg = MoEPPO.build(env.get_observations(), 1, env.num_actions, preset.policy, preset.algo,

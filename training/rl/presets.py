@@ -13,6 +13,7 @@ from typing import Any
 
 from fallrec.training.rl.host_preset import HOST_DESCRIPTION, HOST_OVERRIDES
 from fallrec.training.rl.policy import PolicyCfg, PolicyHead
+from fallrec.training.rl.policy_io import CheckpointError
 
 
 @dataclass
@@ -350,6 +351,14 @@ def with_added_fields(run: dict) -> dict:
     if not isinstance(algo, dict) or all(k in algo for k in ADDED_ALGO_FIELDS):
         return run
     return {**run, "preset": {**run["preset"], "algo": {**ADDED_ALGO_FIELDS, **algo}}}
+
+
+def saved_preset(run: Any, source: Any) -> Preset:
+    """The preset a checkpoint's run settings record (with the fields they predate filled in); `source` names the
+    checkpoint in the error when there are none."""
+    if not isinstance(run, dict) or "preset" not in run:
+        raise CheckpointError(f"{source}: no run settings in this checkpoint")
+    return preset_from_dict(with_added_fields(run)["preset"])
 
 
 def config_diff(saved: dict, current: dict, prefix: str = "") -> list[str]:

@@ -38,9 +38,8 @@ from fallrec.training.rl.presets import (
     describe_presets,
     get_preset,
     parse_override,
-    preset_from_dict,
+    saved_preset,
     staged_preset,
-    with_added_fields,
 )
 from fallrec.training.rl.recipe import (
     DEFAULT_RECIPE,
@@ -136,9 +135,8 @@ def resolve_run_args(args: argparse.Namespace) -> tuple[Preset, int, int]:
         if args.resume:
             raise ValueError("--init-from starts a new run; to continue it later pass only --resume")
         parent = read_checkpoint(args.init_from, TRAIN_FORMAT).get("run", {})
-        if "preset" not in parent:
-            raise CheckpointError(f"{args.init_from}: no run settings in this checkpoint")
-        preset = get_preset(args.preset) if args.preset else preset_from_dict(with_added_fields(parent)["preset"])
+        recorded = saved_preset(parent, args.init_from)
+        preset = get_preset(args.preset) if args.preset else recorded
         if args.stage is not None:
             preset = staged_preset(preset, args.stage)
         num_envs = args.num_envs or parent.get("num_envs")
@@ -156,7 +154,7 @@ def resolve_run_args(args: argparse.Namespace) -> tuple[Preset, int, int]:
         raise CheckpointError(f"{args.out}: nothing to resume (no config.json)")
     config = json.loads(config_path.read_text())
     saved = config["run"]
-    preset = preset_from_dict(with_added_fields(saved)["preset"])
+    preset = saved_preset(saved, config_path)
     preset.save_interval = config.get("save_interval", preset.save_interval)
     for flag, given, stored in (("--preset", args.preset, preset.name), ("--num-envs", args.num_envs,
                                 saved["num_envs"]), ("--seed", args.seed, saved["seed"]),
