@@ -137,10 +137,10 @@ def _interpolation_weights(low: float) -> torch.Tensor:
     alg, seen = filled_ppo(l2c2_u_low=low), []
     networks = alg._networks_fn
 
-    def spy(*args):
+    def spy(*args, **kwargs):
         if len(args) == 5:
             seen.append(args[-1])
-        return networks(*args)
+        return networks(*args, **kwargs)
 
     alg._networks_fn = spy
     alg.update()

@@ -7,6 +7,11 @@ the same backward pass. Rollout (`act`, `process_env_step`, `compute_returns`) i
 Multi-critic PPO (HoST; AlgoCfg.reward_groups, critics.py): one critic per reward group, returns and GAE per group,
 the surrogate's advantage the weighted sum of the groups' normalized advantages; no groups is rsl-rl's PPO.
 
+Mirror loss (AlgoCfg.lambda_mirror, not in the paper): Huber(mu(M_o s) - M_a mu(s)) on a share of each mini-batch,
+with M_o, M_a the robot's left-right mirror maps of the history and the actions (sim/mirror.py), so the policy
+learns the right-side get-up from the left-side one and back (Mittal et al., "Symmetry considerations for learning
+task symmetric robot policies", ICRA 2024; rsl-rl's symmetry module offers the same loss).
+
 A rollout collected one update late (overlapped collection, overlap.py) is learned from as decoupled PPO
 (Hilton, Cobbe & Schulman, "Batch size-invariance for policy optimization", 2022): `prepare_rollout` re-centres
 the clip range and the adaptive-KL rule on the current policy and weights each row by pi_current / pi_behaviour.
@@ -29,6 +34,7 @@ from fallrec.training.rl import aux_losses
 from fallrec.training.rl.critics import GroupStorage, group_advantages, group_critic
 from fallrec.training.rl.policy import HeadOutput, MoEActorModel, PolicyCfg
 from fallrec.training.rl.presets import AlgoCfg
+from fallrec.training.sim.mirror import Mirror
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["critic"]}
 HEIGHT_KEY = "height"  # obs group with the privileged base height (N, 1): the estimator's label
@@ -54,12 +60,21 @@ class ModelInputs:
     next_actor: torch.Tensor | None  # (M, D_a) s_t+1 of the first M rows (M: AlgoCfg.l2c2_fraction of B)
     next_critic: torch.Tensor | None  # (M, D_c)
     weight: torch.Tensor | None = None  # (B,) pi_current / pi_behaviour of a late rollout's rows, else None
+    mirrored_actor: torch.Tensor | None = None  # (K, D_a) normalized actor input of M_o s_t, first K rows
 
 
 def _l2c2_sum(out: torch.Tensor, out_interp: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Sum over the valid rows of ||f(s) - f(s_hat)||^2 (aux_losses.masked_l2c2 before its division)."""
     sq = (out.float() - out_interp.float()).square().reshape(out.shape[0], -1).sum(-1)
     return (sq * valid.float()).sum()
+
+
+def mirror_disagreement(mirrored: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean over rows of the Huber distance (delta 1, summed over joints) between mu(M_o s) and M_a mu(s). Huber,
+    not squared: runs/bc-warmup's policy disagrees with its mirror image by a median of 0.15 and a mean of 32
+    (squared, summed over joints) over its own states, a few states far off; squared, those rows set the update
+    (the first try, weight 1: unassisted success 90 -> 0 % within 30 iterations)."""
+    return nn.functional.smooth_l1_loss(mirrored, target, reduction="none", beta=1.0).sum(-1).mean()
 
 
 def update_normalization(model: MLPModel, obs: TensorDict) -> None:
@@ -96,6 +111,7 @@ class MoEPPO(PPO):
         cfg: AlgoCfg,
         device: str = "cpu",
         multi_gpu_cfg: dict | None = None,
+        mirror: tuple[Mirror, Mirror] | None = None,
     ) -> None:
         super().__init__(
             actor,
@@ -120,6 +136,16 @@ class MoEPPO(PPO):
         if not 0.0 < cfg.l2c2_fraction <= 1.0:
             raise ValueError(f"AlgoCfg.l2c2_fraction must lie in (0, 1], got {cfg.l2c2_fraction}")
         self.cfg = cfg
+        if not 0.0 < cfg.mirror_fraction <= 1.0:
+            raise ValueError(f"AlgoCfg.mirror_fraction must lie in (0, 1], got {cfg.mirror_fraction}")
+        if cfg.lambda_mirror < 0.0:
+            raise ValueError(f"AlgoCfg.lambda_mirror must be >= 0, got {cfg.lambda_mirror}")
+        # (index, sign) tensors of the history and action maps; None without them (then an update with
+        # lambda_mirror > 0 is an error; building only to act or to load weights is not).
+        self._mirror = None
+        if mirror is not None:
+            self._mirror = tuple(torch.as_tensor(a, device=device) for m in mirror
+                                 for a in (m.index, m.sign.astype("float32")))
         # Multi-critic (critics.py): the groups' advantage weights, None for one critic on the summed reward.
         self.group_weights = (torch.tensor(cfg.reward_group_weights, device=device) if cfg.reward_groups else None)
         # Fused Adam: one kernel per step instead of ~10 per parameter (the unfused step cost ~10% of an update).
@@ -153,6 +179,7 @@ class MoEPPO(PPO):
         critic_hidden: tuple[int, ...],
         device: str = "cpu",
         multi_gpu_cfg: dict | None = None,
+        mirror: tuple[Mirror, Mirror] | None = None,
     ) -> MoEPPO:
         distribution = {"class_name": "fallrec.training.rl.policy:UprightScaledGaussian",
                         "init_std": policy_cfg.init_std, "std_range": policy_cfg.std_range,
@@ -166,7 +193,7 @@ class MoEPPO(PPO):
             critic, storage = group_critic(critic, groups, critic_hidden), GroupStorage(groups, *storage_args)
         else:
             storage = RolloutStorage(*storage_args)
-        return cls(actor.to(device), critic.to(device), storage, algo_cfg, device, multi_gpu_cfg)
+        return cls(actor.to(device), critic.to(device), storage, algo_cfg, device, multi_gpu_cfg, mirror)
 
     def _autocast(self) -> torch.autocast:
         return torch.autocast(torch.device(self.device).type, dtype=torch.bfloat16, enabled=self.use_mixed_precision)
@@ -239,6 +266,9 @@ class MoEPPO(PPO):
         and the model inputs are normalized then (as each forward's get_latent would: the normalizers change only
         after the update). L2C2 pairs the first M rows of each mini-batch with their s_t+1, gathered once too.
         """
+        if self.cfg.lambda_mirror > 0.0 and self._mirror is None:
+            raise ValueError("AlgoCfg.lambda_mirror > 0 needs the robot's mirror maps (history, actions): "
+                             "MoEPPO.build(..., mirror=sim.mirror.policy_mirrors(robot, history_len))")
         st = self.storage
         n_envs, total = st.num_envs, st.num_envs * st.num_transitions_per_env
         mb_size = total // self.num_mini_batches
@@ -267,6 +297,11 @@ class MoEPPO(PPO):
             first = torch.arange(self.num_mini_batches, device=self.device)[:, None] * mb_size
             next_rows = next_idx[(first + torch.arange(num_l2c2, device=self.device)).reshape(-1)]
             next_actor, next_critic = actor_all[next_rows], critic_all[next_rows]
+        num_mirror = self._mirror_rows(mb_size) if self.cfg.lambda_mirror > 0.0 else 0
+        mirrored = None
+        if num_mirror:  # the first K positions of every mini-batch, in mini-batch order
+            first = torch.arange(self.num_mini_batches, device=self.device)[:, None] * mb_size
+            mirrored = self.mirrored_input(actor_in[(first + torch.arange(num_mirror, device=self.device)).reshape(-1)])
         upright = self.actor.distribution_uprightness(all_obs)  # as MoEActorModel.forward computes it
         upright = upright[indices] if upright is not None else None
         height = all_obs[HEIGHT_KEY].reshape(-1).float()[indices] if HEIGHT_KEY in all_obs.keys() else None
@@ -292,12 +327,31 @@ class MoEPPO(PPO):
                     next_actor=next_actor[l2c2_rows] if next_actor is not None else None,
                     next_critic=next_critic[l2c2_rows] if next_critic is not None else None,
                     weight=weights[rows] if weights is not None else None,
+                    mirrored_actor=mirrored[i * num_mirror:(i + 1) * num_mirror] if mirrored is not None else None,
                 )
                 yield batch, inputs
 
     def _l2c2_rows(self, batch_size: int) -> int:
         """M, the rows of a mini-batch of B that L2C2 (eq. 13) is evaluated on: l2c2_fraction of B, at least 1."""
         return batch_size if self.cfg.l2c2_fraction >= 1.0 else max(1, round(self.cfg.l2c2_fraction * batch_size))
+
+    def _mirror_rows(self, batch_size: int) -> int:
+        """K, the rows of a mini-batch of B that the mirror loss is evaluated on: mirror_fraction of B, at least 1."""
+        return max(1, round(self.cfg.mirror_fraction * batch_size))
+
+    def mirrored_input(self, actor_in: torch.Tensor) -> torch.Tensor:
+        """The normalized actor input of the mirrored observations, from the normalized input (B, D_a): normalizing
+        is affine per feature and the mirror a signed permutation, so M_o applies in raw coordinates in between."""
+        index, sign = self._mirror[0], self._mirror[1]
+        norm = self.actor.obs_normalizer
+        if not hasattr(norm, "_mean"):  # no observation normalization
+            return actor_in[:, index] * sign
+        mean, scale = norm._mean.reshape(-1), norm._std.reshape(-1) + norm.eps
+        return ((actor_in[:, index] * scale[index] + mean[index]) * sign - mean) / scale
+
+    def mirror_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """M_a on (..., A) actions (joint targets: the legs swap, yaw and roll flip sign)."""
+        return actions[..., self._mirror[2]] * self._mirror[3]
 
     def _adapt_learning_rate(self, batch: RolloutStorage.Batch, distribution_params: tuple) -> float:
         """rsl_rl's adaptive-KL rule, unchanged; returns the mean KL."""
@@ -342,17 +396,21 @@ class MoEPPO(PPO):
         next_actor: torch.Tensor | None = None,
         next_critic: torch.Tensor | None = None,
         u: torch.Tensor | None = None,
+        mirrored_actor: torch.Tensor | None = None,
     ) -> tuple[HeadOutput, torch.Tensor]:
         """The actor's head and the critic's MLP (forward minus normalizer) on the normalized inputs of a mini-batch
         of B rows; with `next_*` (M rows) on [s; s_hat], s_hat = interpolate_states(s[:M], s_next, u) (eq. 13).
         The normalizer is affine per feature, so s_hat is the normalized interpolated observation. One function,
         so that torch.compile fuses the interpolation into building the inputs. Only the first B height estimates
-        enter a loss (eq. 3), so the estimator's backward runs on those alone."""
+        enter a loss (eq. 3), so the estimator's backward runs on those alone. `mirrored_actor` (K rows, the mirror
+        loss's) go last into the actor's call: its output rows are [s; s_hat; M_o s]."""
         b = actor_in.shape[0]
         if next_actor is not None:
             m = next_actor.shape[0]
             actor_in = torch.cat([actor_in, aux_losses.interpolate_states(actor_in[:m], next_actor, u)])
             critic_in = torch.cat([critic_in, aux_losses.interpolate_states(critic_in[:m], next_critic, u)])
+        if mirrored_actor is not None:
+            actor_in = torch.cat([actor_in, mirrored_actor])
         return self.actor.mlp.forward_all(actor_in, estimator_grad_rows=b), self.critic.mlp(critic_in).float()
 
     def _losses(
@@ -367,15 +425,17 @@ class MoEPPO(PPO):
         cfg, terms = self.cfg, {}
         b = inputs.actor.shape[0]
         l2c2 = cfg.use_l2c2 and inputs.next_actor is not None
+        m = 0
         if l2c2:
             m = inputs.next_actor.shape[0]
             if u is None:
                 u = torch.rand(m, device=self.device)
                 if cfg.l2c2_u_low != 0.0:  # HoST's smoothness loss: u ~ U(-1, 1)
                     u = cfg.l2c2_u_low + (1.0 - cfg.l2c2_u_low) * u
-            out, values_all = self._networks_fn(inputs.actor, inputs.critic, inputs.next_actor, inputs.next_critic, u)
+            out, values_all = self._networks_fn(inputs.actor, inputs.critic, inputs.next_actor, inputs.next_critic, u,
+                                                mirrored_actor=inputs.mirrored_actor)
         else:
-            out, values_all = self._networks_fn(inputs.actor, inputs.critic)
+            out, values_all = self._networks_fn(inputs.actor, inputs.critic, mirrored_actor=inputs.mirrored_actor)
         head = HeadOutput(*(t[:b] if t is not None else None for t in out))
         values = values_all[:b]
         self.actor.last_output = head
@@ -401,9 +461,15 @@ class MoEPPO(PPO):
             valid = inputs.next_valid[:m]
             # masked_l2c2 over all B rows when M = B; for M < B the same in expectation over the random M rows
             count = inputs.next_valid.float().sum().clamp_min(1.0) * (m / b)
-            terms["l2c2_policy"] = _l2c2_sum(head.actions[:m], out.actions[b:], valid) / count
+            terms["l2c2_policy"] = _l2c2_sum(head.actions[:m], out.actions[b:b + m], valid) / count
             terms["l2c2_value"] = _l2c2_sum(values[:m], values_all[b:], valid) / count
             loss = loss + cfg.lambda_pi * terms["l2c2_policy"] + cfg.lambda_v * terms["l2c2_value"]
+
+        if inputs.mirrored_actor is not None:  # the mirror loss on the first K rows: mu(M_o s) against M_a mu(s)
+            k = inputs.mirrored_actor.shape[0]
+            mirrored_out = out.actions[b + m:b + m + k]
+            terms["mirror"] = mirror_disagreement(mirrored_out, self.mirror_actions(head.actions[:k]))
+            loss = loss + cfg.lambda_mirror * terms["mirror"]
 
         if head.height is not None:  # eq. 3; only the estimator sees this gradient (estimate detached)
             terms["height_mse"] = (head.height - inputs.height).square().mean()

@@ -66,6 +66,10 @@ class AlgoCfg:
     # height estimator only; the actor acts as it started and the adaptive-KL rule holds the learning rate. A
     # clone's first PPO updates otherwise follow the advantages of a fresh critic.
     actor_warmup_iterations: int = 0
+    # Mirror loss (ppo.py; not in the paper): weight of ||mu(M_o s) - M_a mu(s)||^2, the policy's disagreement with
+    # its own left-right mirror image, on mirror_fraction of each mini-batch. 0: off.
+    lambda_mirror: float = 0.0
+    mirror_fraction: float = 0.25
 
     def __post_init__(self) -> None:
         for name, may_be_none in (("actor_normalizer_until", True), ("actor_warmup_iterations", False)):
@@ -234,6 +238,12 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
     "stance": ("the feet pay -500 per metre beyond 20 cm apart as the base rises (rising in a split), "
                "adaptive-KL learning rate",
                {"env.rewards.term_weight_overrides": {"stance_width": -500.0}, "algo.schedule": "adaptive"}),
+    # Why (issue 22): runs/bc-warmup gets up from a right-side fall in 79.3 % of the report trials and from a
+    # left-side one in 90.9 % (18.7 % against 6.1 % never stood), on a robot that is its own mirror image; the
+    # shipped policy has 96.8 / 97.4 %. The mirror loss (ppo.py) makes each side's get-up the other's teacher.
+    "mirror": ("the policy's disagreement with its left-right mirror image costs 1 x ||mu(M_o s) - M_a mu(s)||^2 "
+               "(ppo.py, sim/mirror.py)",
+               {"algo.lambda_mirror": 1.0}),
 }
 
 
@@ -335,7 +345,7 @@ SPEED_ONLY_ALGO_FIELDS = ("torch_compile",)
 # AlgoCfg fields added after runs were started, with the value such runs used: an older config reads as that.
 ADDED_ALGO_FIELDS = {"l2c2_fraction": 1.0, "overlap_collection": False, "reward_groups": (),
                      "reward_group_weights": (), "l2c2_u_low": 0.0, "actor_normalizer_until": None,
-                     "actor_warmup_iterations": 0}
+                     "actor_warmup_iterations": 0, "lambda_mirror": 0.0, "mirror_fraction": 0.25}
 
 
 def preset_identity(preset: Preset) -> dict[str, Any]:

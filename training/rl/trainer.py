@@ -40,6 +40,7 @@ from fallrec.training.rl.ppo import MoEPPO
 from fallrec.training.rl.presets import Preset, config_diff, preset_identity, with_added_fields
 from fallrec.training.rl.recipe import PhaseProgress, Recipe, describe_end
 from fallrec.training.sim.config import env_cfg_from_overrides
+from fallrec.training.sim.mirror import policy_mirrors
 
 
 @dataclass
@@ -193,9 +194,14 @@ class Trainer:
             raise ValueError(f"preset {preset.name} learns reward groups {preset.algo.reward_groups}, the env "
                              f"returns {groups or 'none'}")
         obs = self.env.get_observations().to(device)
+        mirror = None
+        if preset.algo.lambda_mirror > 0.0:
+            if not hasattr(self.env, "robot"):
+                raise ValueError(f"preset {preset.name}: the mirror loss needs an env with a robot description")
+            mirror = policy_mirrors(self.env.robot, preset.policy.history_len)
         self.alg = MoEPPO.build(
             obs, num_envs, self.env.num_actions, preset.policy, preset.algo, preset.critic_hidden, device,
-            self.dist.multi_gpu_cfg(),
+            self.dist.multi_gpu_cfg(), mirror,
         )
         self.iteration = 0  # completed iterations
         self.total_samples = 0

@@ -41,7 +41,7 @@ from .rewards import (
 )
 from .robot import load_robot
 from .rotations import quat_rotate, rotate_free_pose
-from .snapshot import SensorLayout, Snapshot, projected_gravity
+from .snapshot import SensorLayout, Snapshot, proprio_frame
 from .trials import StandCriteria
 
 FLAT_GROUND = TerrainCfg(slope_fraction=0.0)
@@ -227,9 +227,7 @@ class FallRecoveryEnv(VecEnv):
         return Snapshot.from_sensors(sensors, self.layout, self.ground_normal)
 
     def _proprio(self, sensors: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        L = self.layout
-        return np.concatenate([sensors[:, L.q] - self.robot.default_pose, sensors[:, L.dq], actions,
-                               sensors[:, L.gyro], projected_gravity(sensors[:, L.quat])], axis=1)
+        return proprio_frame(sensors, self.layout, self.robot.default_pose, actions)
 
     @property
     def history(self) -> np.ndarray:

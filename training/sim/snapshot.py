@@ -45,6 +45,14 @@ class SensorLayout:
         self.proprio_end = max(s.stop for s in (self.q, self.dq, self.gyro, self.quat))
 
 
+def proprio_frame(sensors: np.ndarray, layout: SensorLayout, default_pose: np.ndarray,
+                  actions: np.ndarray) -> np.ndarray:
+    """(N, PROPRIO_DIM) one step of the policy's observation: joint positions about the default pose, joint
+    velocities, the last actions, the gyro and projected gravity (mirror.proprio_mirror maps it)."""
+    return np.concatenate([sensors[:, layout.q] - default_pose, sensors[:, layout.dq], actions,
+                           sensors[:, layout.gyro], projected_gravity(sensors[:, layout.quat])], axis=1)
+
+
 def projected_gravity(quat_wxyz: np.ndarray) -> np.ndarray:
     """World gravity direction (0, 0, -1) expressed in the body frame, for (N, 4) unit quaternions."""
     w, x, y, z = quat_wxyz[..., 0], quat_wxyz[..., 1], quat_wxyz[..., 2], quat_wxyz[..., 3]
