@@ -241,9 +241,11 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
     # Why (issue 22): runs/bc-warmup gets up from a right-side fall in 79.3 % of the report trials and from a
     # left-side one in 90.9 % (18.7 % against 6.1 % never stood), on a robot that is its own mirror image; the
     # shipped policy has 96.8 / 97.4 %. The mirror loss (ppo.py) makes each side's get-up the other's teacher.
-    "mirror": ("the policy's disagreement with its left-right mirror image costs 1 x ||mu(M_o s) - M_a mu(s)||^2 "
+    # At weight 1 (squared then) runs/bc-warmup's policy lost every get-up in 30 iterations: the mirror term set the
+    # update. 0.01 on the Huber distance starts at ~0.2 against a surrogate of ~0.01 and falls as the sides agree.
+    "mirror": ("the policy's disagreement with its left-right mirror image costs 0.01 x Huber(mu(M_o s) - M_a mu(s)) "
                "(ppo.py, sim/mirror.py)",
-               {"algo.lambda_mirror": 1.0}),
+               {"algo.lambda_mirror": 0.01}),
 }
 
 
