@@ -66,8 +66,8 @@ class AlgoCfg:
     # height estimator only; the actor acts as it started and the adaptive-KL rule holds the learning rate. A
     # clone's first PPO updates otherwise follow the advantages of a fresh critic.
     actor_warmup_iterations: int = 0
-    # Mirror loss (ppo.py; not in the paper): weight of ||mu(M_o s) - M_a mu(s)||^2, the policy's disagreement with
-    # its own left-right mirror image, on mirror_fraction of each mini-batch. 0: off.
+    # Mirror loss (ppo.py; not in the paper): weight of Huber(mu(M_o s) - M_a mu(s)), the policy's disagreement
+    # with its own left-right mirror image, on mirror_fraction of each mini-batch. 0: off.
     lambda_mirror: float = 0.0
     mirror_fraction: float = 0.25
 
