@@ -49,7 +49,8 @@ def test_a_budget_reached_at_a_phase_end_runs_no_iteration_of_the_next(tmp_path)
 
 
 def test_the_table3_campaign_trains_resumes_evaluates_and_reports(tmp_path):
-    cfg = table3.Table3Cfg(budget_samples=BUDGET, recipe=str(TINY), rows=("ours", "host"), out=tmp_path / "runs",
+    cfg = table3.Table3Cfg(budget_samples=BUDGET, recipe=str(TINY), rows=("ours", "ours-seed1", "host"),
+                           out=tmp_path / "runs",
                            report_dir=tmp_path / "report", torch_compile=False, trials=2,
                            eval_args=("--postures", "supine,prone", "--episode-s", "1", "--batch-size", "2"))
     quiet = Console(quiet=True)
@@ -60,7 +61,7 @@ def test_the_table3_campaign_trains_resumes_evaluates_and_reports(tmp_path):
     doc = table3.run(table3.Table3Cfg(**{**vars(cfg), "resume": True}), fake_env_factory, quiet, progress=False)
     rows = {r["row"]: r for r in doc["rows"]}
     assert list(rows) == list(table3.ROWS)
-    for name in ("ours", "host"):
+    for name in ("ours", "ours-seed1", "host"):
         r = rows[name]
         assert r["not_trained"] is None and r["samples"] == 5 * 64 + 2 * 128 and r["iterations"] == 7
         assert r["train_wall_s"] > 0 and r["success"] is not None
@@ -69,9 +70,15 @@ def test_the_table3_campaign_trains_resumes_evaluates_and_reports(tmp_path):
     assert len(status["sessions"]) == 1  # the resumed campaign skipped the finished row
     assert load_policy(rows["host"]["policy"]).metadata["preset"] == "tiny:second@cpu/host"
     assert rows["ours"]["vs_ours"] is None and rows["host"]["vs_ours"]["trials"] == 2
+    # the replicate: ours' preset and recipe with the next training seed, paired with ours like any row
+    seeds = {n: json.loads((tmp_path / "runs" / str(BUDGET) / n / "config.json").read_text())["run"]["seed"]
+             for n in ("ours", "ours-seed1")}
+    assert seeds == {"ours": 0, "ours-seed1": 1} and rows["ours-seed1"]["preset"] == rows["ours"]["preset"]
+    assert rows["ours-seed1"]["vs_ours"]["trials"] == 2
     assert 0 <= rows["host"]["vs_ours"]["mcnemar_p"] <= 1
     assert rows["mlp"]["not_trained"] == "not started (not among --rows)"
-    assert [c["source"] for c in doc["eval"]["checkpoints"]] == [rows["ours"]["policy"], rows["host"]["policy"]]
+    assert [c["source"] for c in doc["eval"]["checkpoints"]] == [rows[n]["policy"] for n in ("ours", "ours-seed1",
+                                                                                              "host")]
     md = (tmp_path / "report" / f"table3_{BUDGET}.md").read_text()
     assert "not trained: not started" in md and "McNemar p" in md and md.count("## fallrec-eval") == 1
     assert set(table3.PAPER_SUCCESS) == set(table3.ROWS)  # every row faces the paper's figure

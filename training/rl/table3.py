@@ -43,12 +43,16 @@ from fallrec.training.rl.recipe import DEFAULT_RECIPE, Recipe, load_recipe, reci
 from fallrec.training.rl.trainer import default_env_factory, default_num_threads, run_recipe
 from fallrec.training.sim.robot import ASSETS_DIR
 
-# Table III's rows, ours first: the paired reference.
-ROWS = ("ours", "host", "mlp-wide", "mlp", "experts2", "experts4", "experts8", "no-height", "no-cnn", "no-aux",
-        "no-phi", "no-adaptive")
+# Table III's rows, ours first: the paired reference. `ours-seed1` is not the paper's: ours again with the next
+# training seed, so that the report shows how far two runs of one method land apart at its budget (at 16 M samples
+# two runs of ours differed by 28 points: docs/training.md), the yardstick for every other row's difference.
+REPLICATES = {"ours-seed1": 1}  # row -> training seed offset of a replicate of ours
+ROWS = ("ours", "ours-seed1", "host", "mlp-wide", "mlp", "experts2", "experts4", "experts8", "no-height", "no-cnn",
+        "no-aux", "no-phi", "no-adaptive")
 # The paper's Table III success (%, mean ± s.d., 4000 trials each) for the row that matches ours; the paper gives no
 # MLP size, so both MLP rows face its one "w/o MoE" figure.
-PAPER_SUCCESS = {"ours": (99.62, 0.31), "host": (73.49, 0.62), "mlp-wide": (80.17, 0.49), "mlp": (80.17, 0.49),
+PAPER_SUCCESS = {"ours": (99.62, 0.31), "ours-seed1": (99.62, 0.31),
+                 "host": (73.49, 0.62), "mlp-wide": (80.17, 0.49), "mlp": (80.17, 0.49),
                  "experts2": (81.45, 0.35), "experts4": (92.17, 0.49), "experts8": (99.55, 0.35),
                  "no-height": (92.88, 0.52), "no-cnn": (94.71, 0.57), "no-aux": (95.46, 0.60),
                  "no-phi": (98.37, 0.55), "no-adaptive": (98.76, 0.58)}
@@ -62,6 +66,7 @@ class Row:
     preset: str        # the base, or "<base>/<variant>"
     section: str       # Table III's: Baselines or Ablations
     description: str
+    seed_offset: int = 0  # added to the campaign's training seed (a replicate of ours)
 
 
 def table_rows(base: str, names: tuple[str, ...] = ROWS) -> list[Row]:
@@ -69,6 +74,9 @@ def table_rows(base: str, names: tuple[str, ...] = ROWS) -> list[Row]:
     for name in names:
         if name == "ours":
             rows.append(Row(name, base, "Baselines", "the full method: 6 experts, every module"))
+        elif name in REPLICATES:
+            rows.append(Row(name, base, "Baselines", f"the full method again, training seed +{REPLICATES[name]}: "
+                            "the spread of one run", REPLICATES[name]))
         elif name in BASELINE_METHODS or name in ABLATIONS:
             section, table = ("Baselines", BASELINE_METHODS) if name in BASELINE_METHODS else ("Ablations", ABLATIONS)
             rows.append(Row(name, f"{base}/{name}", section, table[name][0]))
@@ -183,7 +191,7 @@ def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console,
     try:
         if not (run / "config.json").is_file():
             share_recording(cfg, recipe, run, console)
-        run_recipe(recipe, run, cfg.seed, cfg.device, resume=(run / "config.json").is_file(),
+        run_recipe(recipe, run, cfg.seed + row.seed_offset, cfg.device, resume=(run / "config.json").is_file(),
                    env_factory=env_factory, console=console, progress=progress, torch_compile=cfg.torch_compile)
         final = read_checkpoint(run / "checkpoints" / "latest.pt", TRAIN_FORMAT)
         # kept here too, so that a finished row's claim needs only its policy.pt and this file (runs/table3 keeps
