@@ -73,7 +73,7 @@ def mirror_disagreement(mirrored: torch.Tensor, target: torch.Tensor) -> torch.T
     """Mean over rows of the Huber distance (delta 1, summed over joints) between mu(M_o s) and M_a mu(s). Huber,
     not squared: runs/bc-warmup's policy disagrees with its mirror image by a median of 0.15 and a mean of 32
     (squared, summed over joints) over its own states, a few states far off; squared, those rows set the update
-    (the first try, weight 1: unassisted success 90 -> 0 % within 30 iterations)."""
+    (the first try, weight 1: unassisted success 82 -> 0 % within 20 iterations)."""
     return nn.functional.smooth_l1_loss(mirrored, target, reduction="none", beta=1.0).sum(-1).mean()
 
 
