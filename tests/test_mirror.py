@@ -9,6 +9,7 @@ import pytest
 
 from fallrec.training.sim.mirror import history_mirror, joint_mirror, mirror_state, proprio_mirror
 from fallrec.training.sim.robot import load_robot
+from fallrec.training.sim.rotations import quat_from_axis_angle
 from fallrec.training.sim.snapshot import SensorLayout, proprio_frame
 
 
@@ -31,9 +32,7 @@ def test_the_maps_are_their_own_inverse_and_swap_the_legs(robot):
 def _random_fallen_state(robot, model, rng):
     qpos, qvel = model.qpos0.copy(), np.zeros(model.nv)
     qpos[:3] = rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), 0.12
-    axis = rng.normal(size=3)
-    angle = rng.uniform(0.5, 2.5)
-    qpos[3:7] = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis / np.linalg.norm(axis)])
+    qpos[3:7] = quat_from_axis_angle(rng.normal(size=3), rng.uniform(0.5, 2.5))
     lo, hi = robot.joint_range.T
     qpos[7:] = rng.uniform(lo, hi)
     qvel[:] = rng.normal(scale=0.5, size=model.nv)

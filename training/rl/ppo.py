@@ -140,12 +140,13 @@ class MoEPPO(PPO):
             raise ValueError(f"AlgoCfg.mirror_fraction must lie in (0, 1], got {cfg.mirror_fraction}")
         if cfg.lambda_mirror < 0.0:
             raise ValueError(f"AlgoCfg.lambda_mirror must be >= 0, got {cfg.lambda_mirror}")
-        # (index, sign) tensors of the history and action maps; None without them (then an update with
+        # (index, sign) tensors of the history map and of the action map; None without them (then an update with
         # lambda_mirror > 0 is an error; building only to act or to load weights is not).
-        self._mirror = None
+        self._obs_mirror = self._action_mirror = None
         if mirror is not None:
-            self._mirror = tuple(torch.as_tensor(a, device=device) for m in mirror
-                                 for a in (m.index, m.sign.astype("float32")))
+            self._obs_mirror, self._action_mirror = (
+                (torch.as_tensor(m.index, device=device), torch.as_tensor(m.sign, dtype=torch.float32, device=device))
+                for m in mirror)
         # Multi-critic (critics.py): the groups' advantage weights, None for one critic on the summed reward.
         self.group_weights = (torch.tensor(cfg.reward_group_weights, device=device) if cfg.reward_groups else None)
         # Fused Adam: one kernel per step instead of ~10 per parameter (the unfused step cost ~10% of an update).
@@ -266,7 +267,7 @@ class MoEPPO(PPO):
         and the model inputs are normalized then (as each forward's get_latent would: the normalizers change only
         after the update). L2C2 pairs the first M rows of each mini-batch with their s_t+1, gathered once too.
         """
-        if self.cfg.lambda_mirror > 0.0 and self._mirror is None:
+        if self.cfg.lambda_mirror > 0.0 and self._obs_mirror is None:
             raise ValueError("AlgoCfg.lambda_mirror > 0 needs the robot's mirror maps (history, actions): "
                              "MoEPPO.build(..., mirror=sim.mirror.policy_mirrors(robot, history_len))")
         st = self.storage
@@ -292,16 +293,18 @@ class MoEPPO(PPO):
         with torch.no_grad():
             actor_all, critic_all = self.actor.get_latent(all_obs), self.critic.get_latent(all_obs)
         actor_in, critic_in = actor_all[indices], critic_all[indices]
-        next_actor = next_critic = None
-        if num_l2c2:  # the first M positions of every mini-batch, in mini-batch order
+
+        def leading(k: int) -> torch.Tensor:
+            """Positions of the first k rows of every mini-batch, in mini-batch order."""
             first = torch.arange(self.num_mini_batches, device=self.device)[:, None] * mb_size
-            next_rows = next_idx[(first + torch.arange(num_l2c2, device=self.device)).reshape(-1)]
+            return (first + torch.arange(k, device=self.device)).reshape(-1)
+
+        next_actor = next_critic = None
+        if num_l2c2:
+            next_rows = next_idx[leading(num_l2c2)]
             next_actor, next_critic = actor_all[next_rows], critic_all[next_rows]
         num_mirror = self._mirror_rows(mb_size) if self.cfg.lambda_mirror > 0.0 else 0
-        mirrored = None
-        if num_mirror:  # the first K positions of every mini-batch, in mini-batch order
-            first = torch.arange(self.num_mini_batches, device=self.device)[:, None] * mb_size
-            mirrored = self.mirrored_input(actor_in[(first + torch.arange(num_mirror, device=self.device)).reshape(-1)])
+        mirrored = self.mirrored_input(actor_in[leading(num_mirror)]) if num_mirror else None
         upright = self.actor.distribution_uprightness(all_obs)  # as MoEActorModel.forward computes it
         upright = upright[indices] if upright is not None else None
         height = all_obs[HEIGHT_KEY].reshape(-1).float()[indices] if HEIGHT_KEY in all_obs.keys() else None
@@ -342,7 +345,7 @@ class MoEPPO(PPO):
     def mirrored_input(self, actor_in: torch.Tensor) -> torch.Tensor:
         """The normalized actor input of the mirrored observations, from the normalized input (B, D_a): normalizing
         is affine per feature and the mirror a signed permutation, so M_o applies in raw coordinates in between."""
-        index, sign = self._mirror[0], self._mirror[1]
+        index, sign = self._obs_mirror
         norm = self.actor.obs_normalizer
         if not hasattr(norm, "_mean"):  # no observation normalization
             return actor_in[:, index] * sign
@@ -351,7 +354,8 @@ class MoEPPO(PPO):
 
     def mirror_actions(self, actions: torch.Tensor) -> torch.Tensor:
         """M_a on (..., A) actions (joint targets: the legs swap, yaw and roll flip sign)."""
-        return actions[..., self._mirror[2]] * self._mirror[3]
+        index, sign = self._action_mirror
+        return actions[..., index] * sign
 
     def _adapt_learning_rate(self, batch: RolloutStorage.Batch, distribution_params: tuple) -> float:
         """rsl_rl's adaptive-KL rule, unchanged; returns the mean KL."""
