@@ -570,8 +570,9 @@ def test_fake_task_learning_improves_return(tmp_path):
 def test_real_env_assisted_rising_improves_return_and_success(tmp_path):
     """Easy setting of the real env: robots lying on their back or front, a constant assist force of 0.5 body
     weight at the head (the curriculum frozen), no randomization, pushes or slopes, 3 s episodes. The untrained
-    policy stands up in few of these episodes (measured 14 %; 52 % after 60 iterations, 128 robots); a short run
-    must raise return and success."""
+    policy stands up in few of these episodes; a short run must raise return and success. Measured with 256 robots,
+    training seeds 0-3: success 4-12 % -> 32-50 % after 60 iterations, return 1.7-2.2 -> 3.9-4.8. With 128 robots
+    the same run is too noisy to test (seed 0 gave 0.09 -> 0.29 on one machine and 0.09 -> 0.12 on another)."""
     from fallrec.training.sim.env import FallRecoveryEnv
 
     def easy_env(cfg, num_envs, seed):
@@ -592,7 +593,7 @@ def test_real_env_assisted_rising_improves_return_and_success(tmp_path):
     preset.policy = dataclasses.replace(preset.policy, init_std=0.5)
     preset.save_interval = 1000
     preset.random_initial_episode_time = False
-    num_envs = 128
+    num_envs = 256
     trainer = Trainer(preset, tmp_path, num_envs, 0, env_factory=easy_env, export_on_finish=False)
     # Episodes start in sync (150 steps = 6.25 iterations), so each round of num_envs finished episodes is full-length:
     # compare the first round with the last one.
@@ -603,7 +604,7 @@ def test_real_env_assisted_rising_improves_return_and_success(tmp_path):
     late_return = statistics.fmean(list(trainer.stats.returns)[-num_envs:])
     late_success = statistics.fmean(list(trainer.stats.success)[-num_envs:])
     print(f"return {early_return:.2f} -> {late_return:.2f}, success {early_success:.2f} -> {late_success:.2f}")
-    assert late_return > early_return + 0.2 * abs(early_return), (early_return, late_return)
+    assert late_return > early_return + 0.3 * abs(early_return), (early_return, late_return)
     assert late_success > early_success + 0.1, (early_success, late_success)
 
 
