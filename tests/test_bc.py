@@ -302,6 +302,32 @@ def test_reward_settings_are_not_part_of_a_recording():
     assert alg is not None
 
 
+def test_a_recording_outlives_env_fields_added_after_it(monkeypatch):
+    """An EnvCfg field added later, at a default that keeps the old behaviour (stuck_replay.record_slopes once
+    invalidated every recording and stopped the Table III campaign): a dataset whose stored env lacks it still
+    fits, and the recording key does not depend on it. A field set away from its default still parts them."""
+    preset = tiny_preset()
+    data = synthetic_dataset(preset, getups=4, steps=3)
+    del data.meta["env"]["stuck_replay"]["record_slopes"]  # recorded before the field existed
+    bc.check_dataset(data, preset, data.meta["layout"], "old.npz")
+    data.meta["env"]["stuck_replay"]["fraction"] = 0.5  # a real difference is still one
+    with pytest.raises(bc.BCError, match="stuck_replay.fraction: dataset 0.5"):
+        bc.check_dataset(data, preset, data.meta["layout"], "old.npz")
+
+    key = bc.recording_key(preset, 192, 6.0, 0, 1.0)
+    identity = bc.env_identity
+
+    def with_a_new_field(cfg):  # EnvCfg as if it had gained a field, at its default, since the key above
+        fields = identity(cfg)
+        fields["stuck_replay"] = {**fields["stuck_replay"], "a_new_switch": False}
+        return fields
+
+    monkeypatch.setattr(bc, "env_identity", with_a_new_field)
+    assert bc.recording_key(preset, 192, 6.0, 0, 1.0) == key
+    moved = tiny_preset(**{"stuck_replay.record_slopes": True})
+    assert bc.recording_key(moved, 192, 6.0, 0, 1.0) != key
+
+
 def test_cli_errors_are_one_line_and_exit_2(tmp_path, capsys):
     def error(argv):
         assert bc.main(argv) == 2

@@ -401,6 +401,30 @@ def test_stuck_replay_takes_flat_ground_from_its_records():
     assert env.stuck_replay.added == added
 
 
+def test_stuck_replay_records_sloped_starts_where_a_foot_can_rest():
+    """With `record_slopes`, a stuck start on a slope is recorded where mu >= tan(slope), and its replay lies on
+    the record's slope again; below that friction (standing still impossible) it is not recorded."""
+    env = _stuck_replay_env(n=16, fraction=1.0, record_slopes=True)
+    env.cfg.terrain.slope_fraction, env.cfg.terrain.slope_deg = 1.0, (15.0, 15.0)
+    env.cfg.randomization.friction = (0.1, 0.5)  # either side of tan 15 deg = 0.268
+    env._step_count = env.max_episode_length + 1
+    env.reset_envs(np.arange(16))
+    gripping = env.params.friction >= np.tan(np.deg2rad(15.0))
+    assert gripping.any() and (~gripping).any(), "the draw must fall on both sides of tan 15 deg"
+    slopes, headings, friction = env.params.slope.copy(), env.params.heading.copy(), env.params.friction.copy()
+    _finish_all(env)
+    assert env.stuck_replay.added == gripping.sum()
+    np.testing.assert_array_equal(np.sort(env.stuck_replay.records["friction"][:env.stuck_replay.size]),
+                                  np.sort(friction[gripping]))
+    assert env.replayed.all()
+    for i in range(16):  # each replay lies on its record's ground, tilted as the record was
+        k = np.flatnonzero(friction == env.params.friction[i])
+        assert len(k) == 1 and gripping[k[0]]
+        assert env.params.slope[i] == slopes[k[0]] and env.params.heading[i] == headings[k[0]]
+        np.testing.assert_allclose(env.ground_normal[i], env.params.ground_normal(np.array([i]))[0])
+    assert (np.rad2deg(env.params.slope) > 14.9).all()
+
+
 def test_stuck_replay_spares_the_probe_and_robots_that_stood():
     env = _stuck_replay_env(n=8, probe_fraction=0.5)
     env._step_count = env.max_episode_length + 1

@@ -110,10 +110,37 @@ def clone_refusal(preset: Preset) -> str | None:
 
 def recording_key(preset: Preset, robots: int, seconds: float, seed: int, hold_s: float) -> str:
     """What a recording depends on, as a short hash: two presets with one key record the same get-ups (their
-    recording envs agree), so a campaign of several presets records once per key (table3.py)."""
-    identity = {"env": env_identity(recording_env_cfg(preset)), "robots": robots, "seconds": seconds, "seed": seed,
-                "hold_s": hold_s}
-    return hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    recording envs agree), so a campaign of several presets records once per key (table3.py). The env enters
+    as the fields it sets away from EnvCfg's defaults, so that a field added to EnvCfg later (at a default that
+    keeps the old behaviour) leaves every key as it was; a changed default is caught by `check_dataset`, which
+    compares whole envs."""
+    env = _away_from(_json(env_identity(recording_env_cfg(preset))), _json(env_identity(EnvCfg())))
+    identity = {"env": env, "robots": robots, "seconds": seconds, "seed": seed, "hold_s": hold_s}
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _json(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=str))
+
+
+def _away_from(values: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """The leaves of nested dict `values` that differ from (or are absent in) `defaults`."""
+    out = {}
+    for key, value in values.items():
+        default = defaults.get(key, object())
+        if isinstance(value, dict) and isinstance(default, dict):
+            if inner := _away_from(value, default):
+                out[key] = inner
+        elif value != default:
+            out[key] = value
+    return out
+
+
+def _with_defaults(stored: Any, defaults: Any) -> Any:
+    """Nested dict `stored` with every leaf it lacks taken from `defaults`."""
+    if not (isinstance(stored, dict) and isinstance(defaults, dict)):
+        return stored
+    return {**defaults, **{key: _with_defaults(value, defaults.get(key)) for key, value in stored.items()}}
 
 
 # EnvCfg fields a recording does not depend on: the thread count, and the reward settings (the planner acts on its
@@ -124,8 +151,10 @@ NOT_RECORDED = ("nthread", "rewards")
 
 def env_identity(cfg: EnvCfg | dict[str, Any]) -> dict[str, Any]:
     """What a dataset's data depends on in its env config (or in a dataset's stored `env`, which older datasets
-    wrote with every field)."""
-    fields = cfg if isinstance(cfg, dict) else dataclasses.asdict(cfg)
+    wrote with every field). A stored env lacks the fields EnvCfg gained after it was recorded: they read as
+    their defaults, which keep the behaviour the recording had."""
+    fields = _with_defaults(cfg, _json(dataclasses.asdict(EnvCfg()))) if isinstance(cfg, dict) \
+        else dataclasses.asdict(cfg)
     return {k: v for k, v in fields.items() if k not in NOT_RECORDED}
 
 

@@ -136,6 +136,9 @@ class StuckReplayCfg:
     fraction: float = 0.0
     capacity: int = 1024
     min_records: int = 32             # replay starts once this many are recorded
+    # Record stuck starts on a slope too, where the friction lets a foot rest on it (mu >= tan slope; below, no
+    # controller can stand still there). Off: only flat ground is recorded, so replayed starts are flat.
+    record_slopes: bool = False
 
 
 @dataclass

@@ -369,15 +369,20 @@ class FallRecoveryEnv(VecEnv):
         self._extras["success"] = success
 
     def _record_stuck(self, ids: np.ndarray, unstable: np.ndarray) -> None:
-        """Keep the starts of finished episodes that began fallen on flat ground and never stood (StuckReplay).
+        """Keep the starts of finished episodes that began fallen on flat ground (with `record_slopes`, also on a
+        slope whose friction lets a foot rest, mu >= tan slope) and never stood (StuckReplay).
         Only after the first episode length: until then an episode may have begun part-way (a fresh run's
         random initial episode time) and had no full chance to stand. A replayed start is not recorded again:
         each record gets the same number of replays on average whether the policy solves it or not, so starts
         that cannot be solved do not multiply and crowd out the rest."""
         if self.cfg.stuck_replay.fraction <= 0 or self._step_count <= self.max_episode_length:
             return
+        slope = self.params.slope[ids]
+        ground = slope == 0.0
+        if self.cfg.stuck_replay.record_slopes:
+            ground |= self.params.friction[ids] >= np.tan(slope)
         stuck = ids[(self.posture_id[ids] < len(self.cfg.resets.postures)) & ~self.has_stood[ids] & ~unstable
-                    & (self.params.slope[ids] == 0.0) & ~self.replayed[ids]]
+                    & ground & ~self.replayed[ids]]
         if len(stuck):
             self.stuck_replay.add(qpos=self.start_qpos[stuck], posture_id=self.posture_id[stuck],
                                   **{name: getattr(self.params, name)[stuck] for name in PARAM_NAMES})
