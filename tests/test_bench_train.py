@@ -138,11 +138,16 @@ def test_speed_knobs_are_not_part_of_a_runs_identity_and_older_configs_read_as_t
     assert get_preset("cpu").algo.l2c2_fraction == 0.5 and get_preset("cpu").algo.overlap_collection
 
 
-def test_fallrec_train_compiles_by_default_and_can_opt_out():
+def test_compile_is_opt_in_everywhere():
+    """Eager by default (an 8-expert update compiled was 5x slower on 2 cores); --compile opts in."""
+    from fallrec.training.rl import bench_train, table3
     from fallrec.training.rl.train import build_parser
 
-    assert build_parser().parse_args(["--out", "x"]).compile is True
-    assert build_parser().parse_args(["--out", "x", "--no-compile"]).compile is False
+    assert build_parser().parse_args(["--out", "x"]).compile is False
+    assert build_parser().parse_args(["--out", "x", "--compile"]).compile is True
+    assert bench_train.build_parser().parse_args([]).compile is False
+    assert table3.build_parser().parse_args(["--budget-samples", "1M"]).compile is False
+    assert table3.Table3Cfg(budget_samples=1).torch_compile is False
     assert get_preset("cpu").algo.torch_compile is False  # the library default: Trainer users opt in
 
 

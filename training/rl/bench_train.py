@@ -1,7 +1,7 @@
 """`fallrec-bench-train`: end-to-end training samples/s against collection alone, on the real env (issue 9).
 
     fallrec-bench-train                                   # cpu preset, 512 envs, threads and compile as fallrec-train
-    fallrec-bench-train --no-compile                      # the update eager (fallrec-train --no-compile)
+    fallrec-bench-train --compile                         # the update torch.compile'd (fallrec-train --compile)
     fallrec-bench-train --preset paper --num-envs 1024 --rounds 3
     fallrec-bench-train --set algo.l2c2_fraction=1.0      # any preset field, as in presets.apply_overrides
 
@@ -172,8 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=5, help="timed rounds, each one collect-only + one training iteration")
     p.add_argument("--warmup", type=int, default=2, help="training iterations before timing")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: fallrec-train's)")
-    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
-                   help="AlgoCfg.torch_compile, default on as in fallrec-train (--no-compile: eager)")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
+                   help="AlgoCfg.torch_compile, default off as in fallrec-train (--compile: the compiled update)")
     p.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
                    metavar="FIELD=VALUE", help="override a preset field, e.g. algo.l2c2_fraction=1.0 (repeatable)")
     p.add_argument("--seed", type=int, default=0)

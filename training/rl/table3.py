@@ -98,7 +98,7 @@ class Table3Cfg:
     evaluate: bool = True
     seed: int = 0
     device: str = "cpu"
-    torch_compile: bool = True
+    torch_compile: bool = False  # fallrec-train's default (docs/training.md, Compile)
     trials: int = 4000
     eval_seed: int = 0
     eval_args: tuple[str, ...] = ()   # more fallrec-eval flags, e.g. ("--slope-deg", "15")
@@ -422,7 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="training seed of every row")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="learner device")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
-    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True, help="torch.compile updates")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
+                   help="torch.compile updates (off by default, as fallrec-train)")
     p.add_argument("--trials", type=int, default=4000, help="fallrec-eval trials per row")
     p.add_argument("--eval-seed", type=int, default=0, help="fallrec-eval seed (the same trials for every row)")
     p.add_argument("--eval-arg", dest="eval_args", action="append", default=[], metavar="ARG",

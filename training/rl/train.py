@@ -117,9 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--check-set", dest="check_env", type=parse_override, action="append", default=[],
                         metavar="FIELD=VALUE", help="an EnvCfg field of the check's trial env (repeatable), e.g. "
                         "terrain.slope_fraction=1.0 terrain.slope_deg='(15.0, 15.0)' for a check on 15 deg slopes")
-    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
-                        help="torch.compile the update's actor and critic (AlgoCfg.torch_compile), default on: ~25%% "
-                             "faster updates; the first run on a machine compiles ~1 min (cached after); eager if it "
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
+                        help="torch.compile the update's actor and critic (AlgoCfg.torch_compile), default off: on 2 "
+                             "CPU cores it made 6-expert updates ~6%% faster, 4-expert ones slower end to end and "
+                             "8-expert ones 5x slower (docs/training.md); the first run compiles ~40 s; eager if it "
                              "fails")
     return parser
 
