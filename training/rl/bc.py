@@ -62,7 +62,7 @@ from fallrec.training.rl.policy_io import (
     read_checkpoint,
 )
 from fallrec.training.rl.ppo import HEIGHT_KEY, OBS_GROUPS, MoEPPO
-from fallrec.training.rl.presets import Preset, get_preset, preset_identity, saved_preset
+from fallrec.training.rl.presets import Preset, as_json, config_diff, get_preset, preset_identity, saved_preset
 from fallrec.training.sim.config import EnvCfg, env_cfg_from_overrides
 from fallrec.training.sim.env import FallRecoveryEnv
 from fallrec.training.sim.resets import FALLEN_POSTURES
@@ -114,13 +114,9 @@ def recording_key(preset: Preset, robots: int, seconds: float, seed: int, hold_s
     as the fields it sets away from EnvCfg's defaults, so that a field added to EnvCfg later (at a default that
     keeps the old behaviour) leaves every key as it was; a changed default is caught by `check_dataset`, which
     compares whole envs."""
-    env = _away_from(_json(env_identity(recording_env_cfg(preset))), _json(env_identity(EnvCfg())))
+    env = _away_from(as_json(env_identity(recording_env_cfg(preset))), as_json(env_identity(EnvCfg())))
     identity = {"env": env, "robots": robots, "seconds": seconds, "seed": seed, "hold_s": hold_s}
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def _json(value: Any) -> Any:
-    return json.loads(json.dumps(value, default=str))
 
 
 def _away_from(values: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
@@ -153,7 +149,7 @@ def env_identity(cfg: EnvCfg | dict[str, Any]) -> dict[str, Any]:
     """What a dataset's data depends on in its env config (or in a dataset's stored `env`, which older datasets
     wrote with every field). A stored env lacks the fields EnvCfg gained after it was recorded: they read as
     their defaults, which keep the behaviour the recording had."""
-    fields = _with_defaults(cfg, _json(dataclasses.asdict(EnvCfg()))) if isinstance(cfg, dict) \
+    fields = _with_defaults(cfg, as_json(dataclasses.asdict(EnvCfg()))) if isinstance(cfg, dict) \
         else dataclasses.asdict(cfg)
     return {k: v for k, v in fields.items() if k not in NOT_RECORDED}
 
@@ -339,22 +335,14 @@ def record_dataset(preset: Preset, robots: int, seconds: float, seed: int = 0, h
 # --------------------------------------------------------------------------------------------------- fit
 
 
-def differences(recorded: Any, expected: Any, prefix: str = "") -> list[str]:
-    """'path: dataset X, preset Y' for every leaf that differs between two nested dicts (after a JSON round trip)."""
-    recorded, expected = json.loads(json.dumps(recorded, default=str)), json.loads(json.dumps(expected, default=str))
-    if not (isinstance(recorded, dict) and isinstance(expected, dict)):
-        return [] if recorded == expected else [f"{prefix[:-1] or 'value'}: dataset {recorded!r}, preset {expected!r}"]
-    return [d for key in sorted(set(recorded) | set(expected))
-            for d in differences(recorded.get(key, "<missing>"), expected.get(key, "<missing>"), f"{prefix}{key}.")]
-
-
 def check_dataset(data: GetupDataset, preset: Preset, layout: dict[str, Any], source: str) -> None:
     """The dataset must come from this preset's recording env and fit its actor's observation and action layout."""
-    diff = differences(data.meta.get("layout", {}), layout)
+    diff = config_diff(data.meta.get("layout", {}), layout, ("dataset", "preset"))
     if diff:
         raise BCError(f"{source}: its observation/action layout does not fit preset {preset.name}'s env: "
                       + "; ".join(diff[:6]))
-    diff = differences(env_identity(data.meta.get("env", {})), env_identity(recording_env_cfg(preset)))
+    diff = config_diff(env_identity(data.meta.get("env", {})), env_identity(recording_env_cfg(preset)),
+                       ("dataset", "preset"))
     if diff:
         raise BCError(f"{source}: recorded with preset {data.meta.get('preset')!r}, whose env differs from "
                       f"{preset.name!r}'s: " + "; ".join(diff[:6]) + f"; record it again with --preset {preset.name}")

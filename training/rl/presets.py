@@ -373,14 +373,18 @@ def saved_preset(run: Any, source: Any) -> Preset:
     return preset_from_dict(with_added_fields(run)["preset"])
 
 
-def config_diff(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """Human-readable differences between two nested config dicts (after a JSON round trip)."""
-    saved, current = json.loads(json.dumps(saved, default=str)), json.loads(json.dumps(current, default=str))
-    out = []
-    for key in sorted(set(saved) | set(current)):
-        a, b = saved.get(key, "<missing>"), current.get(key, "<missing>")
+def as_json(value: Any) -> Any:
+    """`value` as it reads back from JSON (tuples -> lists, other objects -> str): how configs are compared."""
+    return json.loads(json.dumps(value, default=str))
+
+
+def config_diff(saved: Any, current: Any, labels: tuple[str, str] = ("run has", "now")) -> list[str]:
+    """'path: <labels[0]> A, <labels[1]> B' for every leaf that differs between two nested dicts (after a JSON
+    round trip); a key on one side only reads as '<missing>' on the other."""
+    def walk(a: Any, b: Any, prefix: str) -> list[str]:
         if isinstance(a, dict) and isinstance(b, dict):
-            out += config_diff(a, b, f"{prefix}{key}.")
-        elif a != b:
-            out.append(f"{prefix}{key}: run has {a!r}, now {b!r}")
-    return out
+            return [d for key in sorted(set(a) | set(b))
+                    for d in walk(a.get(key, "<missing>"), b.get(key, "<missing>"), f"{prefix}{key}.")]
+        return [] if a == b else [f"{prefix[:-1] or 'value'}: {labels[0]} {a!r}, {labels[1]} {b!r}"]
+
+    return walk(as_json(saved), as_json(current), "")

@@ -37,7 +37,7 @@ from fallrec.training.rl.policy_io import (
     read_checkpoint,
 )
 from fallrec.training.rl.ppo import MoEPPO
-from fallrec.training.rl.presets import Preset, config_diff, preset_identity, with_added_fields
+from fallrec.training.rl.presets import Preset, as_json, config_diff, preset_identity, with_added_fields
 from fallrec.training.rl.recipe import PhaseProgress, Recipe, describe_end
 from fallrec.training.sim.config import env_cfg_from_overrides
 from fallrec.training.sim.mirror import policy_mirrors
@@ -267,7 +267,7 @@ class Trainer:
         """The run's earlier recipe versions stay on record; a recipe that differs from the one config.json holds
         (--recipe-update) adds that one, with the iteration it was replaced at."""
         self.recipe_revisions = list(saved.get("recipe_revisions", []))
-        if self.recipe is not None and "recipe" in saved and _as_json(saved["recipe"]) != _as_json(
+        if self.recipe is not None and "recipe" in saved and as_json(saved["recipe"]) != as_json(
                 self.recipe.to_dict()):
             self.recipe_revisions.append({"recipe": saved["recipe"], "revised_at": time.strftime("%Y-%m-%dT%H:%M:%S")})
 
@@ -618,10 +618,6 @@ class Trainer:
     def export(self) -> None:
         """Inference checkpoint and ONNX (with deployment metadata) of the final policy."""
         write_policy(self.out, self.alg.actor, self.env, self.preset, self.iteration)
-
-
-def _as_json(value: Any) -> Any:
-    return json.loads(json.dumps(value, default=str))
 
 
 def _percent(rate: float | None) -> str:
