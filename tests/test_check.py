@@ -29,7 +29,8 @@ def zero_policy(obs: torch.Tensor):
 
 def test_a_check_counts_each_outcome_by_the_one_success_rule(monkeypatch):
     crit_height, dt = 0.30, 0.02
-    # four trials, five steps: never stands / stands and stays / stands then falls / stands, then unstable
+    # four trials (supine, prone, left, right), five steps: never stands / stands and stays / stands then falls /
+    # stands, then unstable
     h = np.array([[0.10, 0.10, 0.10, 0.10, 0.10],
                   [0.10, 0.32, 0.33, 0.33, 0.33],
                   [0.10, 0.32, 0.33, 0.10, 0.10],
@@ -46,7 +47,8 @@ def test_a_check_counts_each_outcome_by_the_one_success_rule(monkeypatch):
         check.close()
     assert (result.iteration, result.success, result.never_stood, result.fell_after_standing,
             result.unstable) == (7, 0.25, 0.25, 0.25, 0.25)
-    assert "25.0 % of 4 trials" in result.line(4)
+    assert result.by_posture == {"supine": 0.0, "prone": 1.0, "left": 0.0, "right": 0.0}
+    assert "25.0 % of 4 trials" in result.line(4) and "; supine 0 / prone 100 / left 0 / right 0 %)" in result.line(4)
 
 
 def test_every_check_meets_the_same_trials():
@@ -141,6 +143,7 @@ def test_a_recipe_phase_ends_on_a_plateau_of_checks_and_resumes_with_them(tmp_pa
     assert [int(x.split()[1]) for x in lines] == [5, 6, 7, 8, 9]  # phase 1 ends at 8, phase 2 runs one
     scalars = tb_scalars(tmp_path)
     assert [s for s, _ in scalars["Check/success"]] == [2, 4, 6, 8]
+    assert [s for s, _ in scalars["Check/success_right"]] == [2, 4, 6, 8]
     assert all(t > 0 for _, t in scalars["Perf/check_time"])
 
 

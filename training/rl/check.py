@@ -9,8 +9,9 @@ postures in turn. Its trials are the same at every check (one seed, re-seeded ea
 run differ by the policy alone. Its seed is none of fallrec-eval's (selection 11, report 0), so a recipe that
 ends phases on checks selects nothing on the trials that judge it.
 
-Logged as `Check/success`, `Check/never_stood`, `Check/fell_after_standing` and `Perf/check_time`; recipes end
-phases on it (recipe.EndCondition `check_success`, `check_plateau`).
+Logged as `Check/success`, `Check/never_stood`, `Check/fell_after_standing`, `Check/success_<posture>` (a policy
+that gets up from one side better than from the other shows here) and `Perf/check_time`; recipes end phases on it
+(recipe.EndCondition `check_success`, `check_plateau`).
 """
 
 from __future__ import annotations
@@ -61,11 +62,13 @@ class CheckResult:
     fell_after_standing: float
     unstable: float
     seconds: float              # wall time of the check
+    by_posture: dict[str, float] = field(default_factory=dict)  # success of each start posture's trials
 
     def line(self, trials: int) -> str:
+        postures = " / ".join(f"{name} {100 * value:.0f}" for name, value in self.by_posture.items())
         return (f"check at it {self.iteration}: {100 * self.success:.1f} % of {trials} trials (never stood "
-                f"{100 * self.never_stood:.1f} %, fell after standing {100 * self.fell_after_standing:.1f} %), "
-                f"{self.seconds:.1f} s")
+                f"{100 * self.never_stood:.1f} %, fell after standing {100 * self.fell_after_standing:.1f} %"
+                + (f"; {postures} %" if postures else "") + f"), {self.seconds:.1f} s")
 
 
 class Check:
@@ -90,7 +93,8 @@ class Check:
         cfg, env = self.cfg, self._env()
         env.rng = np.random.default_rng(cfg.seed)  # the same trials at every check
         n = cfg.trials
-        reset_to_postures(env, [POSTURES[i % len(POSTURES)] for i in range(n)])
+        postures = np.array([POSTURES[i % len(POSTURES)] for i in range(n)])
+        reset_to_postures(env, list(postures))
 
         def act(obs):
             with torch.inference_mode():
@@ -98,9 +102,10 @@ class Check:
 
         rec = run_trials(env, act, n, round(cfg.seconds / env.step_dt))
         t_stand, fell, ran_to_end = stand_then_fall(rec, env.criteria)
-        stood = t_stand >= 0
-        return CheckResult(iteration, float(np.mean(success(rec, env.criteria))), float(np.mean(~stood)),
-                           float(np.mean(stood & fell)), float(np.mean(~ran_to_end)), time.perf_counter() - start)
+        stood, won = t_stand >= 0, success(rec, env.criteria)
+        by_posture = {name: float(np.mean(won[postures == name])) for name in POSTURES}
+        return CheckResult(iteration, float(np.mean(won)), float(np.mean(~stood)), float(np.mean(stood & fell)),
+                           float(np.mean(~ran_to_end)), time.perf_counter() - start, by_posture)
 
     def close(self) -> None:
         if self.env is not None:

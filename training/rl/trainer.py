@@ -533,6 +533,8 @@ class Trainer:
         if self.writer is not None:
             for key in ("success", "never_stood", "fell_after_standing", "unstable"):
                 self.writer.add_scalar(f"Check/{key}", getattr(result, key), self.iteration)
+            for posture, value in result.by_posture.items():
+                self.writer.add_scalar(f"Check/success_{posture}", value, self.iteration)
             self.writer.add_scalar("Perf/check_time", result.seconds, self.iteration)
         line = result.line(self.check.cfg.trials)
         cond = self.recipe.phases[self.phase.index].end_when if self.phase is not None else None
