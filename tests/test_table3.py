@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from fake_env import fake_env_factory
 from rich.console import Console
-from test_recipe import TINY, probe_env, progress_lines
+from test_recipe import TINY, crash_at_step, probe_env, progress_lines
 
 from fallrec.training.rl import table3
 from fallrec.training.rl.policy_io import load_policy, read_checkpoint
@@ -178,3 +178,48 @@ def test_a_killed_campaign_keeps_the_rows_session_time_and_resumes_it(tmp_path, 
     assert "--resume" in capsys.readouterr().out
     status = json.loads((tmp_path / str(BUDGET) / "ours" / table3.STATUS_FILE).read_text())
     assert status["state"] == "running" and len(status["sessions"]) == 1 and status["sessions"][0]["wall_s"] > 0
+
+
+def test_a_finished_run_of_the_same_recipe_is_adopted_as_a_row_and_others_are_refused(tmp_path):
+    """--adopt ours=DIR: a run of the campaign's recipe on the row's preset with the row's seed, finished, within the
+    budget, becomes the row (evaluated from its own directory, its logged time as the row's); a run of another
+    recipe or seed, an unfinished one, or a row that already has its own run is refused with the reason."""
+    outside = tmp_path / "outside"
+    run_recipe(load_recipe(str(TINY)), outside, env_factory=probe_env, console=Console(quiet=True), progress=False)
+    (outside / "curves.csv").write_text("iteration,Perf/iteration_time,Perf/check_time\n1,1.5,\n2,2.0,0.25\n")
+    cfg = table3.Table3Cfg(budget_samples=10_000, recipe=str(TINY), rows=("ours", "host"), out=tmp_path / "runs",
+                           report_dir=tmp_path / "report", evaluate=False, adopt=(("ours", outside),))
+    table3.run(table3.Table3Cfg(**{**vars(cfg), "rows": ("ours",)}), fake_env_factory, Console(quiet=True),
+               progress=False)
+    assert not (tmp_path / "runs" / "10000" / "ours" / "config.json").exists()  # nothing trained for it
+    ours = table3.row_facts(cfg, table3.table_rows("cpu", ("ours",))[0], True)
+    assert ours["not_trained"] is None and Path(ours["run"]) == outside and ours["adopted_from"] == str(outside)
+    assert (ours["samples"], ours["iterations"], ours["train_wall_s"]) == (5 * 64 + 6 * 128, 11, 3.75)
+    table3.adopt_row(cfg, table3.table_rows("cpu", ("ours",))[0], outside)  # again: a no-op
+    md = table3.summary_markdown({"budget_samples": 10_000, "recipe": str(TINY), "base": "cpu", "runs": "r",
+                                  "trials": 0, "eval_seed": 0, "rows": [{**ours, "success": None, "vs_ours": None}]})
+    assert f"- ours: `{outside}`" in md
+
+    def refused(row: str, run: Path, match: str, **changes) -> None:
+        c = table3.Table3Cfg(**{**vars(cfg), "out": tmp_path / "other", **changes})
+        with pytest.raises(ValueError, match=match):
+            table3.adopt_row(c, table3.table_rows("cpu", (row,))[0], run)
+
+    refused("ours-seed1", outside, "trained with seed 0, the row's is 1")
+    refused("host", outside, "not the row's recipe: preset: run has 'cpu', the row needs 'cpu/host'")
+    refused("ours", outside, "over the budget", budget_samples=500)
+    refused("ours", tmp_path / "nothing", "no config.json with a recipe")
+    other = tmp_path / "other.toml"
+    other.write_text(TINY.read_text().replace("iterations = 6", "iterations = 7"))
+    refused("ours", outside, r"phases: run has .*'iterations': 6", recipe=str(other))
+    cut = tmp_path / "cut"
+    with pytest.raises(RuntimeError, match="power cut"):
+        run_recipe(load_recipe(str(TINY)), cut, env_factory=crash_at_step(8 * 4 + 3), console=Console(quiet=True),
+                   progress=False)
+    refused("ours", cut, "has not finished its recipe")
+    c = table3.Table3Cfg(**{**vars(cfg), "out": tmp_path / "own", "adopt": ()})
+    table3.run(table3.Table3Cfg(**{**vars(c), "rows": ("ours",)}), fake_env_factory, Console(quiet=True),
+               progress=False)
+    with pytest.raises(ValueError, match="already holds that row's own run"):
+        table3.adopt_row(c, table3.table_rows("cpu", ("ours",))[0], outside)
+    assert table3.main(["--budget-samples", "100", "--adopt", "ours", "--out", str(tmp_path)]) == 2

@@ -10,7 +10,9 @@ Rows train one after another, each its own recipe run in <out>/<budget>/<row>/: 
 preset (Recipe.with_base; config.json records the recipe, the base it ran on and the budget), ended in whichever
 phase before an iteration that would pass the budget (Recipe.max_samples), so every row stops at the same number
 of samples (to within one iteration where a phase ends early on its probe condition). table3_row.json holds a
-row's state and training time. `--resume` skips finished rows and resumes the current one. fallrec-eval then runs
+row's state and training time. `--resume` skips finished rows and resumes the current one. `--adopt ROW=DIR` takes
+a finished run of the same recipe, preset and seed made outside the campaign (e.g. `fallrec-train --out runs/r`,
+whose ours-row at the recipe's full budget it is) as a row instead of training it again. fallrec-eval then runs
 every trained row on the same trials, in a subprocess (rl never imports eval, tests/test_layout.py), and
 <report-dir>/table3_<budget>.{md,json,html} holds each row's samples, training time, Table III metrics and its
 paired difference to ours (McNemar's exact p, eval/metrics.py paired_success); a row not trained says why. The
@@ -24,6 +26,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as fallrec-train (train.py): before torch loads libgomp
 
 import argparse  # noqa: E402
+import csv
 import html
 import json
 import shutil
@@ -38,7 +41,7 @@ from pathlib import Path
 from rich.console import Console
 
 from fallrec.training.rl.policy_io import TRAIN_FORMAT, read_checkpoint
-from fallrec.training.rl.presets import ABLATIONS, BASELINE_METHODS, BASES, actor_parameters
+from fallrec.training.rl.presets import ABLATIONS, BASELINE_METHODS, BASES, actor_parameters, config_diff
 from fallrec.training.rl.recipe import DEFAULT_RECIPE, Recipe, load_recipe, recipe_from_dict
 from fallrec.training.rl.trainer import default_env_factory, default_num_threads, run_recipe
 from fallrec.training.sim.robot import ASSETS_DIR
@@ -102,13 +105,20 @@ class Table3Cfg:
     trials: int = 4000
     eval_seed: int = 0
     eval_args: tuple[str, ...] = ()   # more fallrec-eval flags, e.g. ("--slope-deg", "15")
+    adopt: tuple[tuple[str, Path], ...] = ()  # (row, finished run directory): adopt_row instead of training it
 
     @property
     def budget_dir(self) -> Path:
         return self.out / str(self.budget_samples)
 
-    def run_dir(self, row: Row) -> Path:
+    def row_dir(self, row: Row) -> Path:
+        """Where the campaign keeps a row: its table3_row.json, and its run unless the row adopted one."""
         return self.budget_dir / row.name
+
+    def run_dir(self, row: Row) -> Path:
+        """The row's recipe run: its own directory, or the run it adopted (adopt_row)."""
+        adopted = _read_json(self.row_dir(row) / STATUS_FILE).get("adopted_from")
+        return Path(adopted) if adopted else self.row_dir(row)
 
 
 # --------------------------------------------------------------------------------------------------- training
@@ -134,10 +144,77 @@ def row_recipe(cfg: Table3Cfg, row: Row) -> Recipe:
             recipe = recipe.from_fresh_networks()  # HoST: its own method, from fresh networks
         return recipe
     recipe = recipe_from_dict(saved, saved["name"])
+    if cfg.run_dir(row) != cfg.row_dir(row):  # an adopted run: its recipe was checked by adopt_row
+        return recipe
     if (recipe.preset, recipe.max_samples) != (row.preset, cfg.budget_samples):
         raise ValueError(f"{cfg.run_dir(row)} trains {recipe.preset} to {recipe.max_samples} samples, not "
                          f"{row.preset} to {cfg.budget_samples}")
     return recipe
+
+
+def _same_recipe(saved: dict, wanted: Recipe) -> list[str]:
+    """Where a run's recipe differs from the one a row trains with; the budget and the `rebased` flag aside (a run
+    on its recipe's own base is not rebased; a run whose samples stay within the budget was never cut by it)."""
+    def comparable(data: dict) -> dict:
+        return {k: v for k, v in recipe_from_dict(data, data["name"]).to_dict().items()
+                if k not in ("max_samples", "rebased")}
+
+    return config_diff(comparable(saved), comparable(wanted.to_dict()), labels=("run has", "the row needs"))
+
+
+def adopt_row(cfg: Table3Cfg, row: Row, run: Path) -> dict:
+    """Take `run`, a finished recipe run made outside the campaign, as `row`: it must run the recipe the row would
+    (campaign recipe on the row's preset), with the row's seed, have finished its last phase (policy.pt written),
+    and stay within the budget, so that training the row here would repeat it. table3_row.json then points at the
+    run (cfg.run_dir) and holds its samples and training time: the iterations' and checks' wall time in its
+    curves.csv (the warm start's recording and fitting are not logged there, ~7 min for `bc`). Refused with a
+    ValueError otherwise; adopting the same run again is a no-op."""
+    home, run = cfg.row_dir(row), Path(run)
+    status = _read_json(home / STATUS_FILE)
+    if status.get("adopted_from") == str(run):
+        return status
+    if status or (home / "config.json").is_file():
+        raise ValueError(f"--adopt {row.name}={run}: {home} already holds that row's own run")
+    config = _read_json(run / "config.json")
+    if "recipe" not in config:
+        raise ValueError(f"--adopt {row.name}={run}: no recipe run there (no config.json with a recipe)")
+    wanted = load_recipe(cfg.recipe).with_base(preset=row.preset, max_samples=cfg.budget_samples)
+    differences = _same_recipe(config["recipe"], wanted)
+    seed, row_seed = config.get("run", {}).get("seed"), cfg.seed + row.seed_offset
+    if differences:
+        raise ValueError(f"--adopt {row.name}={run}: not the row's recipe: {'; '.join(differences)}")
+    if seed != row_seed:
+        raise ValueError(f"--adopt {row.name}={run}: trained with seed {seed}, the row's is {row_seed}")
+    latest = run / "checkpoints" / "latest.pt"
+    final = read_checkpoint(latest, TRAIN_FORMAT) if latest.is_file() else {}
+    phase = final.get("recipe_phase") or {}
+    finished = (phase.get("done") and phase.get("index") == len(wanted.phases) - 1) or phase.get("budget_spent")
+    if not (finished and (run / "policy.pt").is_file()):
+        raise ValueError(f"--adopt {row.name}={run}: the run has not finished its recipe (its latest.pt is in phase "
+                         f"{phase.get('name')!r}, or policy.pt is missing)")
+    if final["total_samples"] > cfg.budget_samples:
+        raise ValueError(f"--adopt {row.name}={run}: {final['total_samples']} samples, over the budget "
+                         f"{cfg.budget_samples}")
+    status = {"row": row.name, "preset": row.preset, "recipe": wanted.name, "budget_samples": cfg.budget_samples,
+              "state": "finished", "error": None, "adopted_from": str(run),
+              "warm_start": _warm_start_note(cfg, wanted), "samples": final["total_samples"],
+              "iterations": final["iteration"], "recipe_revisions": len(config.get("recipe_revisions", [])),
+              "sessions": [{"wall_s": _logged_seconds(run), "cpu_s": None,
+                            "source": "the run's curves.csv: Perf/iteration_time + Perf/check_time"}]}
+    home.mkdir(parents=True, exist_ok=True)
+    _write_json(home / STATUS_FILE, status)
+    return status
+
+
+def _logged_seconds(run: Path) -> float:
+    """Training time a run logged: the sum of its iterations' and checks' wall time (curves.csv, as
+    training_curves writes it); 0 where it has none."""
+    path = run / "curves.csv"
+    if not path.is_file():
+        return 0.0
+    with path.open() as f:
+        return sum(float(r.get(k) or 0.0) for r in csv.DictReader(f) for k in ("Perf/iteration_time",
+                                                                                 "Perf/check_time"))
 
 
 def warm_start_refusal(recipe: Recipe) -> str | None:
@@ -175,9 +252,10 @@ def first_iteration_samples(recipe: Recipe) -> int:
 def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console, progress: bool) -> bool:
     """Train one row (or go on with it); True once it is finished. A failure is recorded, not raised."""
     run = cfg.run_dir(row)
-    status = _read_json(run / STATUS_FILE)
+    status = _read_json(cfg.row_dir(row) / STATUS_FILE)
     if status.get("state") == "finished" and (run / "policy.pt").is_file():
-        console.print(f"table3: {row.name} is trained ({run})")
+        adopted = " (adopted)" if status.get("adopted_from") else ""
+        console.print(f"table3: {row.name} is trained ({run}{adopted})")
         return True
     recipe = row_recipe(cfg, row)
     run.mkdir(parents=True, exist_ok=True)
@@ -219,7 +297,7 @@ def _warm_start_note(cfg: Table3Cfg, recipe: Recipe) -> str | None:
 def row_facts(cfg: Table3Cfg, row: Row, selected: bool) -> dict:
     """What the report says about a row's training: samples, iterations, time, actor size, or why it is missing."""
     run = cfg.run_dir(row)
-    status = _read_json(run / STATUS_FILE)
+    status = _read_json(cfg.row_dir(row) / STATUS_FILE)
     latest = run / "checkpoints" / "latest.pt"
     ckpt = read_checkpoint(latest, TRAIN_FORMAT) if latest.is_file() else {}
     facts = {"row": row.name, "preset": row.preset, "section": row.section, "description": row.description,
@@ -227,7 +305,7 @@ def row_facts(cfg: Table3Cfg, row: Row, selected: bool) -> dict:
              "iterations": ckpt.get("iteration", status.get("iterations")),
              "train_wall_s": sum(s["wall_s"] for s in status.get("sessions", [])),
              "train_cpu_s": sum(s.get("cpu_s") or 0.0 for s in status.get("sessions", [])),
-             "warm_start": status.get("warm_start")}
+             "warm_start": status.get("warm_start"), "adopted_from": status.get("adopted_from")}
     trained = status.get("state") == "finished" and (run / "policy.pt").is_file()
     if trained:
         recipe = row_recipe(cfg, row)
@@ -315,6 +393,11 @@ def summary_markdown(doc: dict) -> str:
              "name each row by its policy's preset, `<recipe>:<phase>@<row preset>`.", "",
              "| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
+    adopted = [f"- {r['row']}: `{r['adopted_from']}`" for r in doc["rows"] if r.get("adopted_from")]
+    if adopted:
+        lines += ["", "Rows adopted from a run of the same recipe, preset and seed made outside the campaign "
+                  "(`--adopt`); their training time is the iterations' and checks' wall time that run logged, "
+                  "without the warm start's recording and fitting:", "", *adopted]
     starts = [f"- {r['row']}: {r['warm_start']}" for r in doc["rows"] if r.get("warm_start")]
     if starts:
         lines += ["", "The recipe starts from a clone of the planner's get-ups (recorded once per recording env); "
@@ -360,11 +443,19 @@ def run(cfg: Table3Cfg, env_factory: Callable = default_env_factory, console: Co
     """Train the selected rows (unless cfg.train is off), evaluate every trained row, write the report."""
     console = console or Console()
     every, selected = table_rows(cfg.base), table_rows(cfg.base, cfg.rows)
+    by_name = {r.name: r for r in every}
+    for name, path in cfg.adopt:
+        if name not in by_name:
+            raise ValueError(f"--adopt {name}={path}: unknown Table III row; rows: {', '.join(ROWS)}")
+        adopt_row(cfg, by_name[name], path)
+        console.print(f"table3: {name} is the run {path} (adopted)")
     if cfg.train:
-        started = [r.name for r in selected if (cfg.run_dir(r) / "config.json").is_file()]
+        started = [r.name for r in selected if (cfg.row_dir(r) / "config.json").is_file()]
         if started and not cfg.resume:
             raise FileExistsError(f"{cfg.budget_dir} already holds rows {started}: pass --resume")
         for row in selected:
+            if _read_json(cfg.row_dir(row) / STATUS_FILE).get("adopted_from"):
+                continue
             need = first_iteration_samples(row_recipe(cfg, row))
             if cfg.budget_samples < need:
                 raise ValueError(f"--budget-samples {cfg.budget_samples} is less than one iteration of row "
@@ -403,6 +494,13 @@ def parse_samples(text: str) -> int:
     return int(value)
 
 
+def parse_adopt(text: str) -> tuple[str, Path]:
+    row, sep, path = text.partition("=")
+    if not sep or not row.strip() or not path.strip():
+        raise ValueError(f"--adopt takes ROW=DIR (e.g. ours=runs/r), got {text!r}")
+    return row.strip(), Path(path.strip())
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m fallrec.training.rl.table3",
                                 description="Table III as one campaign: every row trained by one recipe at one "
@@ -426,6 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch.compile updates (off by default, as fallrec-train)")
     p.add_argument("--trials", type=int, default=4000, help="fallrec-eval trials per row")
     p.add_argument("--eval-seed", type=int, default=0, help="fallrec-eval seed (the same trials for every row)")
+    p.add_argument("--adopt", action="append", default=[], metavar="ROW=DIR",
+                   help="take a finished run of the campaign's recipe with the row's preset and seed (e.g. "
+                        "ours=runs/r from `fallrec-train --out runs/r`) as that row instead of training it (repeat)")
     p.add_argument("--eval-arg", dest="eval_args", action="append", default=[], metavar="ARG",
                    help="another fallrec-eval argument, one token each (repeat): --eval-arg=--slope-deg --eval-arg=15")
     return p
@@ -443,7 +544,8 @@ def main(argv: list[str] | None = None) -> int:
                         rows=tuple(r.strip() for r in args.rows.split(",") if r.strip()), out=args.out,
                         report_dir=args.report_dir, resume=args.resume, train=args.train, evaluate=args.eval,
                         seed=args.seed, device=args.device, torch_compile=args.compile, trials=args.trials,
-                        eval_seed=args.eval_seed, eval_args=tuple(args.eval_args))
+                        eval_seed=args.eval_seed, eval_args=tuple(args.eval_args),
+                        adopt=tuple(parse_adopt(a) for a in args.adopt))
         table_rows(cfg.base, cfg.rows)  # unknown rows fail here
         import torch
 
