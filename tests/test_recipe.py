@@ -255,11 +255,15 @@ def test_resume_between_phases_and_inside_one(tmp_path):
         "recipe": "small", "index": 1, "name": "second", "start_iteration": 3, "held": 0, "done": False,
         "budget_spent": False, "checks": []}
     assert len(inside["episode_stats"]["unassisted"]) > 0
+    # the training compute counts on across the phase change and the crash, from iteration 0
+    assert inside["compute"]["since_iteration"] == 0 and inside["compute"]["seconds"] > done["compute"]["seconds"] > 0
     crash["steps"] = None
     console = Console(record=True, width=400)
     run_recipe(recipe, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
     lines = progress_lines(console)
     assert [int(x.split()[1]) for x in lines] == [7, 8] and all("phase 2/2 second" in x for x in lines)
+    final = read_checkpoint(tmp_path / "checkpoints" / "latest.pt", "fallrec-train")
+    assert final["compute"]["seconds"] > inside["compute"]["seconds"] and final["compute"]["since_iteration"] == 0
     console = Console(record=True, width=400)
     run_recipe(recipe, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
     assert "every phase of recipe 'small' is done" in console.export_text()

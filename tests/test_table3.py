@@ -186,6 +186,7 @@ def test_a_finished_run_of_the_same_recipe_is_adopted_as_a_row_and_others_are_re
     recipe or seed, an unfinished one, or a row that already has its own run is refused with the reason."""
     outside = tmp_path / "outside"
     run_recipe(load_recipe(str(TINY)), outside, env_factory=probe_env, console=Console(quiet=True), progress=False)
+    logged = read_checkpoint(outside / "checkpoints" / "latest.pt", "fallrec-train")["compute"]["seconds"]
     (outside / "curves.csv").write_text("iteration,Perf/iteration_time,Perf/check_time\n1,1.5,\n2,2.0,0.25\n")
     cfg = table3.Table3Cfg(budget_samples=10_000, recipe=str(TINY), rows=("ours", "host"), out=tmp_path / "runs",
                            report_dir=tmp_path / "report", evaluate=False, adopt=(("ours", outside),))
@@ -194,8 +195,11 @@ def test_a_finished_run_of_the_same_recipe_is_adopted_as_a_row_and_others_are_re
     assert not (tmp_path / "runs" / "10000" / "ours" / "config.json").exists()  # nothing trained for it
     ours = table3.row_facts(cfg, table3.table_rows("cpu", ("ours",))[0], True)
     assert ours["not_trained"] is None and Path(ours["run"]) == outside and ours["adopted_from"] == str(outside)
-    assert (ours["samples"], ours["iterations"], ours["train_wall_s"]) == (5 * 64 + 6 * 128, 11, 3.75)
+    assert (ours["samples"], ours["iterations"], ours["train_wall_s"]) == (5 * 64 + 6 * 128, 11, logged)
     table3.adopt_row(cfg, table3.table_rows("cpu", ("ours",))[0], outside)  # again: a no-op
+    # a run resumed from a checkpoint older than the compute count: its curves.csv instead
+    older = {"compute": {"seconds": 9.0, "since_iteration": 5}}
+    assert table3._logged_compute(outside, older)["wall_s"] == table3._logged_compute(outside, {})["wall_s"] == 3.75
     md = table3.summary_markdown({"budget_samples": 10_000, "recipe": str(TINY), "base": "cpu", "runs": "r",
                                   "trials": 0, "eval_seed": 0, "rows": [{**ours, "success": None, "vs_ours": None}]})
     assert f"- ours: `{outside}`" in md

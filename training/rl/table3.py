@@ -166,8 +166,8 @@ def adopt_row(cfg: Table3Cfg, row: Row, run: Path) -> dict:
     """Take `run`, a finished recipe run made outside the campaign, as `row`: it must run the recipe the row would
     (campaign recipe on the row's preset), with the row's seed, have finished its last phase (policy.pt written),
     and stay within the budget, so that training the row here would repeat it. table3_row.json then points at the
-    run (cfg.run_dir) and holds its samples and training time: the iterations' and checks' wall time in its
-    curves.csv (the warm start's recording and fitting are not logged there, ~7 min for `bc`). Refused with a
+    run (cfg.run_dir) and holds its samples and training time: the iterations' and checks' wall time it logged
+    (_logged_compute; the warm start's recording and fitting are not in it, ~7 min for `bc`). Refused with a
     ValueError otherwise; adopting the same run again is a no-op."""
     home, run = cfg.row_dir(row), Path(run)
     status = _read_json(home / STATUS_FILE)
@@ -199,22 +199,25 @@ def adopt_row(cfg: Table3Cfg, row: Row, run: Path) -> dict:
               "state": "finished", "error": None, "adopted_from": str(run),
               "warm_start": _warm_start_note(cfg, wanted), "samples": final["total_samples"],
               "iterations": final["iteration"], "recipe_revisions": len(config.get("recipe_revisions", [])),
-              "sessions": [{"wall_s": _logged_seconds(run), "cpu_s": None,
-                            "source": "the run's curves.csv: Perf/iteration_time + Perf/check_time"}]}
+              "sessions": [_logged_compute(run, final)]}
     home.mkdir(parents=True, exist_ok=True)
     _write_json(home / STATUS_FILE, status)
     return status
 
 
-def _logged_seconds(run: Path) -> float:
-    """Training time a run logged: the sum of its iterations' and checks' wall time (curves.csv, as
-    training_curves writes it); 0 where it has none."""
-    path = run / "curves.csv"
-    if not path.is_file():
-        return 0.0
-    with path.open() as f:
-        return sum(float(r.get(k) or 0.0) for r in csv.DictReader(f) for k in ("Perf/iteration_time",
-                                                                                 "Perf/check_time"))
+def _logged_compute(run: Path, final: dict) -> dict:
+    """The training time a run logged, as a table3_row.json session: the iterations' and checks' wall time, from
+    its last checkpoint where that counts from iteration 0 (Trainer.compute_s), else summed from its curves.csv
+    (as training_curves writes it from TensorBoard); 0 where it has neither."""
+    compute = final.get("compute") or {}
+    if compute.get("since_iteration") == 0:
+        return {"wall_s": compute["seconds"], "cpu_s": None, "source": "the run's checkpoint (compute)"}
+    path, seconds = run / "curves.csv", 0.0
+    if path.is_file():
+        with path.open() as f:
+            seconds = sum(float(r.get(k) or 0.0) for r in csv.DictReader(f)
+                          for k in ("Perf/iteration_time", "Perf/check_time"))
+    return {"wall_s": seconds, "cpu_s": None, "source": "the run's curves.csv: Perf/iteration_time + Perf/check_time"}
 
 
 def warm_start_refusal(recipe: Recipe) -> str | None:

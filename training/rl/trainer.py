@@ -205,6 +205,10 @@ class Trainer:
         )
         self.iteration = 0  # completed iterations
         self.total_samples = 0
+        # Training compute: the wall time of the iterations and checks since iteration `compute_since` (0 unless
+        # the run resumed a checkpoint from before this count existed), carried across resumes, phases and
+        # --init-from like the sample count. Recording and fitting a warm start are not in it.
+        self.compute_s, self.compute_since = 0.0, 0
         self.stats = EpisodeStats(num_envs, device)
         self._collector_rng: torch.Tensor | None = None  # the worker's action-noise stream, from a checkpoint
         if resume:
@@ -305,6 +309,7 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "env_state": self.env.state_dict() if hasattr(self.env, "state_dict") else {},
             "episode_stats": self.stats.state_dict(),
+            "compute": {"seconds": self.compute_s, "since_iteration": self.compute_since},
             **({"recipe_phase": self.phase.state_dict()} if self.phase is not None else {}),
             **({"collector_rng": self.worker.generator.get_state()} if self.worker is not None else {}),
             **({"warm_start": self.warm_start} if self.warm_start is not None else {}),
@@ -363,6 +368,8 @@ class Trainer:
         self.alg.load(alg_state, strict=True)
         self.alg.learning_rate = data["learning_rate"]
         self.iteration, self.total_samples = data["iteration"], data["total_samples"]
+        compute = data.get("compute") or {"seconds": 0.0, "since_iteration": self.iteration}  # older: from here on
+        self.compute_s, self.compute_since = float(compute["seconds"]), int(compute["since_iteration"])
         torch.set_rng_state(data["torch_rng"])  # the same action-noise stream the run would have drawn
         self._collector_rng = data.get("collector_rng")  # an overlapped run's worker stream
         self.warm_start = data.get("warm_start")
@@ -489,6 +496,7 @@ class Trainer:
                 self.iteration += 1
                 self.total_samples += samples_per_it
                 checked = self._run_check()
+                self.compute_s += times.wall_s + (checked.seconds if checked is not None else 0.0)
                 if self.phase is not None:
                     phase_done = self.phase.advance(self.recipe.phases[self.phase.index], self.iteration,
                                                     self.stats.unassisted_success_rate,
@@ -579,6 +587,7 @@ class Trainer:
             w.add_scalar("Perf/collection_time", collect_time, it)
             w.add_scalar("Perf/learning_time", learn_time, it)
             w.add_scalar("Perf/iteration_time", times.wall_s, it)
+            w.add_scalar("Perf/compute_hours", self.compute_s / 3600.0, it)
             if self.phase is not None:
                 w.add_scalar("Recipe/phase", self.phase.index, it)
             if stats.mean_return is not None:
