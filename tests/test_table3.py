@@ -227,3 +227,29 @@ def test_a_finished_run_of_the_same_recipe_is_adopted_as_a_row_and_others_are_re
     with pytest.raises(ValueError, match="already holds that row's own run"):
         table3.adopt_row(c, table3.table_rows("cpu", ("ours",))[0], outside)
     assert table3.main(["--budget-samples", "100", "--adopt", "ours", "--out", str(tmp_path)]) == 2
+
+
+def test_a_campaign_keeps_one_recipe(tmp_path):
+    """campaign.json records the recipe, base and seed at the first start; a later call with another recipe (say the
+    default changed meanwhile) is refused before any row trains, and so is a campaign from before campaign.json
+    whose started row ran another recipe."""
+    cfg = table3.Table3Cfg(budget_samples=BUDGET, recipe=str(TINY), rows=("ours",), out=tmp_path / "runs",
+                           report_dir=tmp_path / "report", evaluate=False)
+    table3.run(cfg, fake_env_factory, Console(quiet=True), progress=False)
+    campaign = json.loads((tmp_path / "runs" / str(BUDGET) / table3.CAMPAIGN_FILE).read_text())
+    assert campaign["recipe"]["name"] == "tiny" and (campaign["base"], campaign["seed"]) == ("cpu", 0)
+    other = tmp_path / "other.toml"
+    other.write_text(TINY.read_text().replace("iterations = 6", "iterations = 7"))
+    for changes, match in (({"recipe": str(other)}, "is a campaign of recipe 'tiny'"),
+                           ({"seed": 3}, "seed: the campaign has 0, this call has 3")):
+        with pytest.raises(ValueError, match=match):
+            table3.run(table3.Table3Cfg(**{**vars(cfg), "resume": True, "rows": ("host",), **changes}),
+                       fake_env_factory, Console(quiet=True), progress=False)
+    assert not (tmp_path / "runs" / str(BUDGET) / "host").exists()
+    (tmp_path / "runs" / str(BUDGET) / table3.CAMPAIGN_FILE).unlink()  # as a campaign started before the file
+    with pytest.raises(ValueError, match="row ours ran another recipe than 'other'"):
+        table3.run(table3.Table3Cfg(**{**vars(cfg), "resume": True, "recipe": str(other)}), fake_env_factory,
+                   Console(quiet=True), progress=False)
+    table3.run(table3.Table3Cfg(**{**vars(cfg), "resume": True}), fake_env_factory, Console(quiet=True),
+               progress=False)
+    assert (tmp_path / "runs" / str(BUDGET) / table3.CAMPAIGN_FILE).is_file()  # written again from its rows

@@ -134,15 +134,20 @@ def _write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+def campaign_row_recipe(cfg: Table3Cfg, row: Row) -> Recipe:
+    """The campaign's recipe on the row's preset with the budget: what a row starts with."""
+    recipe = load_recipe(cfg.recipe).with_base(preset=row.preset, max_samples=cfg.budget_samples)
+    if recipe.warm_start is not None and warm_start_refusal(recipe) is not None:
+        recipe = recipe.from_fresh_networks()  # HoST: its own method, from fresh networks
+    return recipe
+
+
 def row_recipe(cfg: Table3Cfg, row: Row) -> Recipe:
     """The recipe a row trains with: a started run's own (its config.json), checked against the row; else the
-    campaign's recipe on the row's preset with the budget."""
+    campaign's (campaign_row_recipe)."""
     saved = _read_json(cfg.run_dir(row) / "config.json").get("recipe")
     if saved is None:
-        recipe = load_recipe(cfg.recipe).with_base(preset=row.preset, max_samples=cfg.budget_samples)
-        if recipe.warm_start is not None and warm_start_refusal(recipe) is not None:
-            recipe = recipe.from_fresh_networks()  # HoST: its own method, from fresh networks
-        return recipe
+        return campaign_row_recipe(cfg, row)
     recipe = recipe_from_dict(saved, saved["name"])
     if cfg.run_dir(row) != cfg.row_dir(row):  # an adopted run: its recipe was checked by adopt_row
         return recipe
@@ -441,11 +446,40 @@ def write_report(cfg: Table3Cfg, doc: dict, work: Path | None) -> Path:
 # -------------------------------------------------------------------------------------------------------- run
 
 
+CAMPAIGN_FILE = "campaign.json"
+
+
+def check_campaign(cfg: Table3Cfg, rows: list[Row]) -> None:
+    """One campaign, one recipe: <budget>/campaign.json records the recipe (and base) its rows run, written at its
+    first start; a later call with another recipe (e.g. after the default recipe changed) is refused before any
+    row trains, as is one whose started rows already ran another (a campaign from before campaign.json)."""
+    path = cfg.budget_dir / CAMPAIGN_FILE
+    recipe = load_recipe(cfg.recipe)
+    mine = {"recipe": recipe.to_dict(), "base": cfg.base, "seed": cfg.seed}
+    fix = "pass the campaign's --recipe, --base and --seed, or another --out / --budget-samples"
+    if path.is_file():
+        saved = _read_json(path)
+        diff = config_diff(saved, mine, labels=("the campaign has", "this call has"))
+        if diff:
+            raise ValueError(f"{cfg.budget_dir} is a campaign of recipe {saved['recipe']['name']!r} on "
+                             f"{saved['base']!r}: {'; '.join(diff)}; {fix}")
+        return
+    for row in rows:
+        saved = _read_json(cfg.run_dir(row) / "config.json").get("recipe")
+        diff = _same_recipe(saved, campaign_row_recipe(cfg, row)) if saved is not None else []
+        if diff:
+            raise ValueError(f"{cfg.budget_dir}: row {row.name} ran another recipe than {recipe.name!r}: "
+                             f"{'; '.join(diff)}; {fix}")
+    cfg.budget_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(path, mine)
+
+
 def run(cfg: Table3Cfg, env_factory: Callable = default_env_factory, console: Console | None = None,
         progress: bool = True) -> dict:
     """Train the selected rows (unless cfg.train is off), evaluate every trained row, write the report."""
     console = console or Console()
     every, selected = table_rows(cfg.base), table_rows(cfg.base, cfg.rows)
+    check_campaign(cfg, every)
     by_name = {r.name: r for r in every}
     for name, path in cfg.adopt:
         if name not in by_name:
