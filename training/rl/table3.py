@@ -183,7 +183,7 @@ def adopt_row(cfg: Table3Cfg, row: Row, run: Path) -> dict:
     config = _read_json(run / "config.json")
     if "recipe" not in config:
         raise ValueError(f"--adopt {row.name}={run}: no recipe run there (no config.json with a recipe)")
-    wanted = load_recipe(cfg.recipe).with_base(preset=row.preset, max_samples=cfg.budget_samples)
+    wanted = campaign_row_recipe(cfg, row)
     differences = _same_recipe(config["recipe"], wanted)
     seed, row_seed = config.get("run", {}).get("seed"), cfg.seed + row.seed_offset
     if differences:
