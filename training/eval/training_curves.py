@@ -24,6 +24,8 @@ import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from fallrec.training.rl.check import POSTURES
+
 CURVES = (("Check/success", "unassisted success of the mean policy (check)"),
           ("Train/unassisted_success", "unassisted success (probe slice)"),
           ("Train/success_rate", "success rate (with training aids)"), ("Train/mean_reward", "mean episode return"))
@@ -35,7 +37,8 @@ TIME_TAGS = ("Perf/collection_time", "Perf/learning_time")
 CHECK_TIME_TAG = "Perf/check_time"  # a check (rl/check.py) runs after its iteration: added on top
 # Kept in curves.csv besides the plotted curves: what a reader of the campaign needs to see next to them.
 EXTRA_TAGS = ("Policy/mean_std", "Curriculum/assist_force_fraction", "Curriculum/randomization_scale", *TIME_TAGS,
-              WALL_TAG, CHECK_TIME_TAG, "Check/never_stood", "Check/fell_after_standing", "Recipe/phase")
+              WALL_TAG, CHECK_TIME_TAG, "Perf/compute_hours", "Check/never_stood", "Check/fell_after_standing",
+              *(f"Check/success_{p}" for p in POSTURES), "Recipe/phase")
 CSV_NAME = "curves.csv"
 MAX_POINTS = 1500  # per line of the figure (the csv keeps every iteration)
 
