@@ -137,6 +137,7 @@ def test_a_recipe_phase_ends_on_a_plateau_of_checks_and_resumes_with_them(tmp_pa
     run_recipe(recipe, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
     text = console.export_text()
     assert "check at it 8: 0.0 % of 4 trials" in text and "check at it 10" not in text
+    assert " h of training compute |" in text and "since iteration" not in text  # counted from 0, across the kill
     assert "phase first: plateau rule from 4 checks" in text
     assert "phase first: last 2 checks +0.0 points over the 2 before (ends below +1)" in text
     lines = [x for x in text.splitlines() if x.startswith("it ")]

@@ -544,7 +544,9 @@ class Trainer:
             for posture, value in result.by_posture.items():
                 self.writer.add_scalar(f"Check/success_{posture}", value, self.iteration)
             self.writer.add_scalar("Perf/check_time", result.seconds, self.iteration)
-        line = result.line(self.check.cfg.trials)
+        line = result.line(self.check.cfg.trials) + f" | {self.compute_s / 3600:.2f} h of training compute"
+        if self.compute_since:
+            line += f" since iteration {self.compute_since}"
         cond = self.recipe.phases[self.phase.index].end_when if self.phase is not None else None
         if cond is not None and cond.check_plateau is not None:  # how close the phase is to its end
             gain = self.phase.window_gain(cond)
