@@ -208,7 +208,7 @@ STAGES: dict[str, tuple[str, dict[str, Any]]] = {
     # decides which stalls and falls training sees. Half the noise bound trains closer to the evaluated policy.
     "quiet": ("action noise bound halved: std at most 0.4 (0.12 upright) instead of 0.8 (0.24)",
               {"policy.std_range": (0.05, 0.4), "policy.init_std": 0.4}),
-    # Why (issue 23): the shipped policy gets up on 15 deg in 20.6 % of trials and from `arbitrary` starts in 88 %.
+    # Why (issue 23): the shipped policy gets up on 15 deg in 20.7 % of trials and from `arbitrary` starts in 88 %.
     # In training 30 % of the robots stood on a slope uniform in 0-15 deg and 10 % of the resets were twisted.
     # The first version of this stage (60 % on 0-20 deg, run to 10700 in runs/slopes: its 15 deg checks stayed at
     # 22-24 %) kept the lineage's stuck replay at half the fallen starts, and a replayed start takes its record's

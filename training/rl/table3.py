@@ -157,11 +157,17 @@ def row_recipe(cfg: Table3Cfg, row: Row) -> Recipe:
     return recipe
 
 
+def _comparable(recipe: dict) -> dict:
+    """A recipe as runs are compared: without its description (words, not settings)."""
+    return {k: v for k, v in recipe.items() if k != "description"}
+
+
 def _same_recipe(saved: dict, wanted: Recipe) -> list[str]:
-    """Where a run's recipe differs from the one a row trains with; the budget and the `rebased` flag aside (a run
-    on its recipe's own base is not rebased; a run whose samples stay within the budget was never cut by it)."""
+    """Where a run's recipe differs from the one a row trains with; the description, the budget and the `rebased`
+    flag aside (a run on its recipe's own base is not rebased; a run whose samples stay within the budget was never
+    cut by it)."""
     def comparable(data: dict) -> dict:
-        return {k: v for k, v in recipe_from_dict(data, data["name"]).to_dict().items()
+        return {k: v for k, v in _comparable(recipe_from_dict(data, data["name"]).to_dict()).items()
                 if k not in ("max_samples", "rebased")}
 
     return config_diff(comparable(saved), comparable(wanted.to_dict()), labels=("run has", "the row needs"))
@@ -459,7 +465,8 @@ def check_campaign(cfg: Table3Cfg, rows: list[Row]) -> None:
     fix = "pass the campaign's --recipe, --base and --seed, or another --out / --budget-samples"
     if path.is_file():
         saved = _read_json(path)
-        diff = config_diff(saved, mine, labels=("the campaign has", "this call has"))
+        diff = config_diff({**saved, "recipe": _comparable(saved["recipe"])}, {**mine, "recipe": _comparable(
+            mine["recipe"])}, labels=("the campaign has", "this call has"))
         if diff:
             raise ValueError(f"{cfg.budget_dir} is a campaign of recipe {saved['recipe']['name']!r} on "
                              f"{saved['base']!r}: {'; '.join(diff)}; {fix}")
