@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from fallrec.training.eval.config import EvalError
-from fallrec.training.eval.evaluate import trial_settings
+from fallrec.training.eval.evaluate import differing_settings, trial_settings
 from fallrec.training.eval.metrics import paired_success
+from fallrec.training.eval.report import success_of_codes
 
 
 @dataclass(frozen=True)
@@ -35,7 +36,7 @@ class Entry:
 
     @property
     def success(self) -> np.ndarray:
-        return np.array([100.0 if c == "S" else 0.0 for c in self.outcomes])
+        return success_of_codes(self.outcomes)
 
 
 def load_entry(spec: str) -> Entry:
@@ -61,7 +62,7 @@ def load_entry(spec: str) -> Entry:
 
 def check_same_trials(reference: Entry, other: Entry) -> None:
     a, b = reference.settings, other.settings
-    differ = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+    differ = differing_settings(a, b)
     if differ or len(reference.outcomes) != len(other.outcomes):
         what = ", ".join(f"{k} ({a.get(k)!r} / {b.get(k)!r})" for k in differ) or "the number of trials"
         raise EvalError(f"{other.label} ran other trials than {reference.label}: {what}")

@@ -151,6 +151,11 @@ def trial_settings(config: dict) -> dict:
     return {k: v for k, v in json.loads(json.dumps(config)).items() if k not in NOT_TRIAL_SETTINGS}
 
 
+def differing_settings(a: dict, b: dict) -> list[str]:
+    """The trial settings (trial_settings) in which two reports differ, sorted."""
+    return sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+
+
 def load_paired_reference(path: Path, cfg: EvalCfg) -> tuple[str, str]:
     """(name, per-trial outcome letters) of the first checkpoint of a saved report whose trials are this run's;
     a clear error before any trial runs otherwise."""
@@ -166,7 +171,7 @@ def load_paired_reference(path: Path, cfg: EvalCfg) -> tuple[str, str]:
                         "run its checkpoint again with this run instead")
     ours = trial_settings({**asdict(cfg), "episode_s": cfg.episode_seconds})
     theirs = trial_settings(config)
-    differ = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
+    differ = differing_settings(ours, theirs)
     if differ:
         raise EvalError("--paired-with: its trials are not this run's; settings that differ: "
                         + ", ".join(f"{k} (saved {theirs.get(k)!r}, now {ours.get(k)!r})" for k in differ))

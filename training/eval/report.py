@@ -106,6 +106,11 @@ def trial_outcome_codes(per_trial: dict[str, np.ndarray]) -> str:
     return "".join(codes)
 
 
+def success_of_codes(codes: str) -> np.ndarray:
+    """Per-trial success (100 or 0) of a report's outcome letters (trial_outcome_codes)."""
+    return 100.0 * (np.frombuffer(codes.encode(), dtype="S1") == OUTCOME_CODES["success"].encode())
+
+
 def summarize(result: CheckpointResult, rng: np.random.Generator, n_resamples: int = 1000) -> dict:
     every = np.ones(result.trial_posture.shape, bool)
     out = {
@@ -155,8 +160,7 @@ def paired_comparisons(results: list[CheckpointResult], reference: tuple[str, st
     letters) when given, else every checkpoint after the first against the first."""
     if reference is not None:
         name, codes = reference
-        ref_success = 100.0 * (np.frombuffer(codes.encode(), dtype="S1") == b"S")
-        pairs = [(name, ref_success, r) for r in results]
+        pairs = [(name, success_of_codes(codes), r) for r in results]
     else:
         pairs = [(results[0].name, results[0].per_trial["success"], r) for r in results[1:]]
     return [{"reference": name, "other": r.name, **paired_success(ref, r.per_trial["success"])}
