@@ -15,7 +15,8 @@ from test_recipe import TINY, crash_at_step, probe_env, progress_lines
 
 from fallrec.training.rl import table3
 from fallrec.training.rl.policy_io import load_policy, read_checkpoint
-from fallrec.training.rl.recipe import CLONE_START_FIELDS, RecipeError, load_recipe
+from fallrec.training.rl.recipe import CLONE_START_FIELDS, RecipeError, load_recipe, parse_samples
+from fallrec.training.rl.train import _recipe_run, build_parser
 from fallrec.training.rl.trainer import run_recipe
 
 # tiny.toml: phase 1 runs 8 robots x 8 steps = 64 samples per iteration for 5 iterations, phase 2 16 x 8 = 128.
@@ -46,6 +47,68 @@ def test_a_budget_reached_at_a_phase_end_runs_no_iteration_of_the_next(tmp_path)
     assert (tmp_path / "policy.pt").is_file()
     with pytest.raises(RecipeError, match="max_samples must be a positive integer"):
         load_recipe(str(TINY)).with_base(max_samples=0)
+
+
+def test_a_raised_or_lifted_budget_continues_the_run_in_the_phase_it_stopped_in(tmp_path):
+    """A Table III row goes on as a run of its own: `fallrec-train --resume --budget-samples N|none` continues a run
+    that spent its budget from its last checkpoint, inside the phase it stopped in, to the new budget or the
+    phases' own ends; a lowered budget is refused before training; config.json keeps each budget it ran under."""
+    run_recipe(load_recipe(str(TINY)).with_base(preset="mlp", max_samples=BUDGET), tmp_path, env_factory=probe_env,
+               console=Console(quiet=True), progress=False)
+    resume = ["--out", str(tmp_path), "--resume", "--budget-samples"]
+    with pytest.raises(RecipeError, match="raised or lifted, not lowered"):
+        _recipe_run(build_parser().parse_args([*resume, "500"]))
+    raised = _recipe_run(build_parser().parse_args([*resume, str(5 * 64 + 4 * 128)]))
+    assert raised.max_samples == 5 * 64 + 4 * 128 and raised.preset == "mlp" and raised.rebased
+    console = Console(record=True, width=400)
+    run_recipe(raised, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
+    text = console.export_text()
+    assert "budget of 832 samples spent at 832 samples (iteration 9), phase 2" in text
+    lines = [x for x in text.splitlines() if x.startswith("it ")]
+    assert [int(x.split()[1]) for x in lines] == [8, 9] and all("phase 2/2 second" in x for x in lines)
+    lifted = _recipe_run(build_parser().parse_args([*resume, "none"]))
+    assert lifted.max_samples is None
+    console = Console(record=True, width=400)
+    run_recipe(lifted, tmp_path, resume=True, env_factory=probe_env, console=console, progress=False)
+    assert [int(x.split()[1]) for x in progress_lines(console)] == [10, 11]  # phase 2 to its own cap, 5 + 6
+    latest = read_checkpoint(tmp_path / "checkpoints" / "latest.pt", "fallrec-train")["recipe_phase"]
+    assert latest["done"] and not latest["budget_spent"]
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["recipe"]["max_samples"] is None
+    assert [r["recipe"]["max_samples"] for r in config["recipe_revisions"]] == [BUDGET, 5 * 64 + 4 * 128]
+    assert [r["iteration"] for r in config["recipe_revisions"]] == [7, 9]
+    with pytest.raises(ValueError, match="pass it with --recipe"):
+        _recipe_run(build_parser().parse_args(["--out", str(tmp_path / "p"), "--preset", "mlp", "--budget-samples",
+                                               "1M"]))
+
+
+def test_a_row_at_a_larger_budget_carries_on_its_run_at_a_smaller_one(tmp_path):
+    """--extend-from: the full-budget row starts from the short-budget row's latest.pt (same recipe and seed, cut
+    later) and trains only the iterations past it; its time counts from iteration 0; rows without such a run, or a
+    budget that is not smaller, are refused before anything trains."""
+    small = table3.Table3Cfg(budget_samples=BUDGET, recipe=str(TINY), rows=("ours",), out=tmp_path / "runs",
+                             report_dir=tmp_path / "report", torch_compile=False, evaluate=False)
+    table3.run(small, fake_env_factory, Console(quiet=True), progress=False)
+    big = table3.Table3Cfg(**{**vars(small), "budget_samples": 2000, "extend_from": BUDGET})
+    with pytest.raises(ValueError, match="row ours-seed1: no run with a checkpoint"):
+        table3.run(table3.Table3Cfg(**{**vars(big), "rows": ("ours-seed1",)}), fake_env_factory,
+                   Console(quiet=True), progress=False)
+    with pytest.raises(ValueError, match="not a smaller budget"):
+        table3.run(table3.Table3Cfg(**{**vars(big), "extend_from": 2000}), fake_env_factory, Console(quiet=True),
+                   progress=False)
+    console = Console(record=True, width=400)
+    doc = table3.run(big, fake_env_factory, console, progress=False)
+    assert [int(x.split()[1]) for x in progress_lines(console)] == [8, 9, 10, 11]  # phase 2 from 7 to its cap
+    ours = {r["row"]: r for r in doc["rows"]}["ours"]
+    assert ours["not_trained"] is None and (ours["samples"], ours["iterations"]) == (5 * 64 + 6 * 128, 11)
+    home = tmp_path / "runs" / "2000" / "ours"
+    status = json.loads((home / table3.STATUS_FILE).read_text())
+    assert status["extended_from"] == str(tmp_path / "runs" / str(BUDGET) / "ours") and len(status["sessions"]) == 2
+    assert status["sessions"][0]["note"] == f"at budget {BUDGET}" and status["state"] == "finished"
+    config = json.loads((home / "config.json").read_text())
+    assert config["recipe"]["max_samples"] == 2000
+    assert [r["recipe"]["max_samples"] for r in config["recipe_revisions"]] == [BUDGET]
+    assert table3.extend_row(big, table3.table_rows("cpu", ("ours",))[0], BUDGET) is None  # once only
 
 
 def test_the_table3_campaign_trains_resumes_evaluates_and_reports(tmp_path):
@@ -96,8 +159,8 @@ def test_the_table3_campaign_trains_resumes_evaluates_and_reports(tmp_path):
 
 
 def test_rows_and_budgets_are_checked_before_training(tmp_path):
-    assert table3.parse_samples("50M") == 50_000_000 and table3.parse_samples("2.5e7") == 25_000_000
-    assert table3.parse_samples("50_000") == 50_000
+    assert parse_samples("50M") == 50_000_000 and parse_samples("2.5e7") == 25_000_000
+    assert parse_samples("50_000") == 50_000
     with pytest.raises(ValueError, match="unknown Table III row 'bogus'"):
         table3.table_rows("cpu", ("ours", "bogus"))
     assert [r.preset for r in table3.table_rows("paper", ("ours", "no-cnn"))] == ["paper", "paper/no-cnn"]

@@ -35,6 +35,7 @@ then named `<recipe>:<phase>@<base>`, so that a row's checkpoints and policy say
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import tomllib
 from dataclasses import dataclass, field
@@ -146,6 +147,10 @@ class Recipe:
     def phase_envs(self, index: int) -> int:
         return self.phases[index].num_envs or get_preset(self.preset).num_envs
 
+    def iteration_samples(self, index: int, world_size: int = 1) -> int:
+        """Samples one iteration of phase `index` collects (robots x steps per robot, over all processes)."""
+        return self.phase_envs(index) * self.phase_preset(index).algo.num_steps_per_env * world_size
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
@@ -161,6 +166,11 @@ class Recipe:
         if max_samples is not None:
             data["max_samples"] = max_samples
         return recipe_from_dict(data, self.name)
+
+    def with_budget(self, max_samples: int | None) -> Recipe:
+        """This recipe with another sample budget; None: none (the phases' caps and rules end it)."""
+        return dataclasses.replace(self, max_samples=None) if max_samples is None else self.with_base(
+            max_samples=max_samples)
 
 
 @dataclass
@@ -229,6 +239,17 @@ class PhaseProgress:
     def reopened(self, phases: tuple[Phase, ...], iteration: int) -> bool:
         """Whether a phase that ended goes on under these phases (a revised recipe's): see `over`."""
         return self.done and self.index < len(phases) and not self.over(phases[self.index], iteration)
+
+    def resume_under(self, recipe: Recipe, iteration: int, samples: int, world_size: int = 1) -> None:
+        """Read this progress, stored at a checkpoint at `iteration` after `samples` samples, again under the recipe
+        the resume runs (a revision's): a phase the sample budget ended goes on if the budget was raised or lifted
+        so that another iteration fits (it is then over by its own cap and rule only); a phase that ended on its
+        cap or rule goes on if the revision raised or changed them (`over`)."""
+        if self.budget_spent and (recipe.max_samples is None or samples + recipe.iteration_samples(
+                self.index, world_size) <= recipe.max_samples):
+            self.budget_spent = False
+        if self.reopened(recipe.phases, iteration):
+            self.done = False
 
     def window_gain(self, cond: EndCondition) -> float | None:
         """Mean of the last `check_plateau` checks minus the mean of the ones before them, over the checks from the
@@ -386,23 +407,30 @@ def recipe_from_dict(data: dict[str, Any], name: str) -> Recipe:
     return recipe
 
 
-def check_revision(old: Recipe, new: Recipe, progress: PhaseProgress, iteration: int) -> None:
-    """Whether a run of `old` whose latest checkpoint is at `iteration`, in phase `progress`, may continue under
-    `new` (`fallrec-train --resume --recipe-update`): a revision of the same recipe that keeps what already
-    trained. Every phase begun so far keeps its name, settings and robots; their caps and end rules may change
-    (config.json keeps the version they ran under), but the phase in progress may not end before `iteration`;
-    later phases are free. RecipeError names what differs."""
+def check_revision(old: Recipe, new: Recipe, progress: PhaseProgress, iteration: int, samples: int = 0) -> None:
+    """Whether a run of `old` whose latest checkpoint is at `iteration` after `samples` samples, in phase
+    `progress`, may continue under `new` (`fallrec-train --resume --recipe-update` or `--budget-samples`): a
+    revision of the same recipe that keeps what already trained. Every phase begun so far keeps its name,
+    settings and robots; their caps and end rules may change (config.json keeps the version they ran under), but
+    the phase in progress may not end before `iteration`; later phases are free. The sample budget may be raised
+    or lifted, not lowered. RecipeError names what differs."""
     # the phase the resume runs first: the next one, unless the revision reopens the one that ended
-    reopened = progress.reopened(new.phases, iteration)
-    current = progress.index + 1 if progress.done and not reopened else progress.index
+    resumed = dataclasses.replace(progress, checks=list(progress.checks))
+    resumed.resume_under(new, iteration, samples)
+    reopened = progress.done and not resumed.done
+    current = progress.index + 1 if resumed.done else progress.index
     where = f"recipe {new.name!r} cannot revise the run's"
     if new.name != old.name:
         raise RecipeError(f"{where} recipe {old.name!r}: a revision keeps the recipe's name (its phases' presets "
                           "carry it)")
-    for name in ("preset", "set", "rebased", "max_samples", "warm_start"):
+    for name in ("preset", "set", "rebased", "warm_start"):
         if getattr(new, name) != getattr(old, name):
             raise RecipeError(f"{where}: `{name}` changed ({getattr(old, name)!r} -> {getattr(new, name)!r}); "
                               "the run was trained under the old one")
+    if old.max_samples is not None and new.max_samples is not None and new.max_samples < old.max_samples \
+            or old.max_samples is None and new.max_samples is not None:
+        raise RecipeError(f"{where}: the sample budget may be raised or lifted, not lowered ({old.max_samples} -> "
+                          f"{new.max_samples})")
     if len(new.phases) <= current:
         raise RecipeError(f"{where}: it has {len(new.phases)} phases, the run is in phase {current + 1}")
     for i in range(progress.index + 1):  # begun: trained under these settings
@@ -425,6 +453,18 @@ def _network_shape(preset: Preset) -> dict[str, Any]:
             "estimator_hidden": tuple(p.estimator_hidden), "gate_hidden": tuple(p.gate_hidden),
             "encoder_channels": p.encoder_channels, "latent_dim": p.latent_dim, "use_height": p.use_height,
             "use_cnn": p.use_cnn, "critic_hidden": tuple(preset.critic_hidden)}
+
+
+def parse_samples(text: str) -> int:
+    """'50000000', '50_000_000', '50M', '2.5e7', '500k' -> a positive number of samples."""
+    scale = {"k": 10**3, "m": 10**6, "g": 10**9}.get(text[-1:].lower(), 1)
+    try:
+        value = float(text[:-1] if scale > 1 else text.replace("_", "")) * scale
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of samples (e.g. 50M), got {text!r}") from None
+    if value < 1 or value != int(value):
+        raise argparse.ArgumentTypeError(f"expected a positive whole number of samples, got {text!r}")
+    return int(value)
 
 
 def recipe_names() -> list[str]:

@@ -12,7 +12,9 @@ phase before an iteration that would pass the budget (Recipe.max_samples), so ev
 of samples (to within one iteration where a phase ends early on its probe condition). table3_row.json holds a
 row's state and training time. `--resume` skips finished rows and resumes the current one. `--adopt ROW=DIR` takes
 a finished run of the same recipe, preset and seed made outside the campaign (e.g. `fallrec-train --out runs/r`,
-whose ours-row at the recipe's full budget it is) as a row instead of training it again. fallrec-eval then runs
+whose ours-row at the recipe's full budget it is) as a row instead of training it again. `--extend-from 16M`
+starts a row that has no run at this budget from its run at the smaller one (the same recipe and seed, cut
+later), so a full-budget row does not repeat the short budget's samples. fallrec-eval then runs
 every trained row on the same trials, in a subprocess (rl never imports eval, tests/test_layout.py), and
 <report-dir>/table3_<budget>.{md,json,html} holds each row's samples, training time, Table III metrics and its
 paired difference to ours (McNemar's exact p, eval/metrics.py paired_success); a row not trained says why. The
@@ -27,6 +29,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as fallrec-train (train.p
 
 import argparse  # noqa: E402
 import csv
+import dataclasses
 import html
 import json
 import shutil
@@ -42,7 +45,7 @@ from rich.console import Console
 
 from fallrec.training.rl.policy_io import TRAIN_FORMAT, read_checkpoint
 from fallrec.training.rl.presets import ABLATIONS, BASELINE_METHODS, BASES, actor_parameters, config_diff
-from fallrec.training.rl.recipe import DEFAULT_RECIPE, Recipe, load_recipe, recipe_from_dict
+from fallrec.training.rl.recipe import DEFAULT_RECIPE, Recipe, load_recipe, parse_samples, recipe_from_dict
 from fallrec.training.rl.trainer import default_env_factory, default_num_threads, run_recipe
 from fallrec.training.sim.robot import ASSETS_DIR
 
@@ -106,6 +109,7 @@ class Table3Cfg:
     eval_seed: int = 0
     eval_args: tuple[str, ...] = ()   # more fallrec-eval flags, e.g. ("--slope-deg", "15")
     adopt: tuple[tuple[str, Path], ...] = ()  # (row, finished run directory): adopt_row instead of training it
+    extend_from: int | None = None  # a smaller budget whose rows' runs this budget's rows carry on (extend_row)
 
     @property
     def budget_dir(self) -> Path:
@@ -144,13 +148,17 @@ def campaign_row_recipe(cfg: Table3Cfg, row: Row) -> Recipe:
 
 def row_recipe(cfg: Table3Cfg, row: Row) -> Recipe:
     """The recipe a row trains with: a started run's own (its config.json), checked against the row; else the
-    campaign's (campaign_row_recipe)."""
+    campaign's (campaign_row_recipe). A run extended from a smaller budget (extend_row) goes on with its budget
+    raised to this one."""
     saved = _read_json(cfg.run_dir(row) / "config.json").get("recipe")
     if saved is None:
         return campaign_row_recipe(cfg, row)
     recipe = recipe_from_dict(saved, saved["name"])
     if cfg.run_dir(row) != cfg.row_dir(row):  # an adopted run: its recipe was checked by adopt_row
         return recipe
+    extended = _read_json(cfg.row_dir(row) / STATUS_FILE).get("extended_from")
+    if extended and recipe.max_samples is not None and recipe.max_samples < cfg.budget_samples:
+        recipe = recipe.with_budget(cfg.budget_samples)  # recorded under the run's recipe_revisions
     if (recipe.preset, recipe.max_samples) != (row.preset, cfg.budget_samples):
         raise ValueError(f"{cfg.run_dir(row)} trains {recipe.preset} to {recipe.max_samples} samples, not "
                          f"{row.preset} to {cfg.budget_samples}")
@@ -212,6 +220,53 @@ def adopt_row(cfg: Table3Cfg, row: Row, run: Path) -> dict:
               "iterations": final["iteration"], "recipe_revisions": len(config.get("recipe_revisions", [])),
               "sessions": [_logged_compute(run, final)]}
     home.mkdir(parents=True, exist_ok=True)
+    _write_json(home / STATUS_FILE, status)
+    return status
+
+
+def extend_row(cfg: Table3Cfg, row: Row, source_budget: int) -> dict | None:
+    """Start `row` at this budget from its own run at a smaller one: a row at budget B is the recipe cut at B,
+    so the row at this budget is the same run carried on. The smaller budget's run must be the campaign's recipe
+    with the row's seed and have spent its budget; its config.json, latest.pt, warm start and TensorBoard logs
+    are copied into this budget's row directory, and row_recipe then raises its budget (the run's config.json
+    keeps the smaller one under recipe_revisions). table3_row.json starts with the smaller row's sessions, so the
+    row's training time counts from iteration 0. None when the row already has a run at this budget (extended or
+    its own) or adopted one; a ValueError names what is missing or different."""
+    home = cfg.row_dir(row)
+    if _read_json(home / STATUS_FILE) or (home / "config.json").is_file():
+        return None
+    if source_budget >= cfg.budget_samples:
+        raise ValueError(f"--extend-from {source_budget}: not a smaller budget than {cfg.budget_samples}")
+    source_cfg = dataclasses.replace(cfg, budget_samples=source_budget)
+    src = source_cfg.row_dir(row)
+    where = f"--extend-from {source_budget}: row {row.name}"
+    latest = src / "checkpoints" / "latest.pt"
+    config = _read_json(src / "config.json")
+    if "recipe" not in config or not latest.is_file():
+        raise ValueError(f"{where}: no run with a checkpoint in {src} (config.json and checkpoints/latest.pt; a "
+                         "finished row keeps only its policy.pt in git)")
+    differences = _same_recipe(config["recipe"], campaign_row_recipe(cfg, row))
+    if differences:
+        raise ValueError(f"{where}: {src} ran another recipe: {'; '.join(differences)}")
+    if config["run"]["seed"] != cfg.seed + row.seed_offset:
+        raise ValueError(f"{where}: {src} trained with seed {config['run']['seed']}, the row's is "
+                         f"{cfg.seed + row.seed_offset}")
+    phase = read_checkpoint(latest, TRAIN_FORMAT).get("recipe_phase") or {}
+    if not phase.get("budget_spent"):
+        raise ValueError(f"{where}: {src} has not spent its budget (its latest.pt is in phase {phase.get('name')!r}"
+                         f"): finish it first (--budget-samples {source_budget} --resume)")
+    (home / "checkpoints").mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src / "config.json", home / "config.json")
+    shutil.copyfile(latest, home / "checkpoints" / "latest.pt")
+    for folder in ("warm_start", "tb"):
+        if (src / folder).is_dir():
+            shutil.copytree(src / folder, home / folder, dirs_exist_ok=True)
+    status = _read_json(src / STATUS_FILE)
+    status = {"row": row.name, "preset": row.preset, "recipe": config["recipe"]["name"],
+              "budget_samples": cfg.budget_samples, "state": "extended", "error": None,
+              "warm_start": status.get("warm_start"), "extended_from": str(src),
+              "sessions": [{**s, "note": f"at budget {source_budget}" + (f": {s['note']}" if s.get("note") else "")}
+                           for s in status.get("sessions", [])]}
     _write_json(home / STATUS_FILE, status)
     return status
 
@@ -497,6 +552,12 @@ def run(cfg: Table3Cfg, env_factory: Callable = default_env_factory, console: Co
         started = [r.name for r in selected if (cfg.row_dir(r) / "config.json").is_file()]
         if started and not cfg.resume:
             raise FileExistsError(f"{cfg.budget_dir} already holds rows {started}: pass --resume")
+        if cfg.extend_from is not None:
+            for row in selected:
+                if not _read_json(cfg.row_dir(row) / STATUS_FILE).get("adopted_from") and extend_row(
+                        cfg, row, cfg.extend_from) is not None:
+                    console.print(f"table3: {row.name} carries on its run at {cfg.extend_from} samples "
+                                  f"({cfg.row_dir(row)})")
         for row in selected:
             if _read_json(cfg.row_dir(row) / STATUS_FILE).get("adopted_from"):
                 continue
@@ -524,18 +585,6 @@ def run(cfg: Table3Cfg, env_factory: Callable = default_env_factory, console: Co
     path = write_report(cfg, doc, work)
     console.print(f"table3: report {path} (.json, .html)")
     return doc
-
-
-def parse_samples(text: str) -> int:
-    """'50000000', '50_000_000', '50M', '2.5e7', '500k' -> a positive number of samples."""
-    scale = {"k": 10**3, "m": 10**6, "g": 10**9}.get(text[-1:].lower(), 1)
-    try:
-        value = float(text[:-1] if scale > 1 else text.replace("_", "")) * scale
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of samples (e.g. 50M), got {text!r}") from None
-    if value < 1 or value != int(value):
-        raise argparse.ArgumentTypeError(f"expected a positive whole number of samples, got {text!r}")
-    return int(value)
 
 
 def parse_adopt(text: str) -> tuple[str, Path]:
@@ -571,6 +620,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adopt", action="append", default=[], metavar="ROW=DIR",
                    help="take a finished run of the campaign's recipe with the row's preset and seed (e.g. "
                         "ours=runs/r from `fallrec-train --out runs/r`) as that row instead of training it (repeat)")
+    p.add_argument("--extend-from", type=parse_samples, default=None, metavar="BUDGET",
+                   help="start each selected row that has no run at this budget from its run at the smaller BUDGET "
+                        "(e.g. 16M; its latest.pt must be there): the same recipe and seed, carried on")
     p.add_argument("--eval-arg", dest="eval_args", action="append", default=[], metavar="ARG",
                    help="another fallrec-eval argument, one token each (repeat): --eval-arg=--slope-deg --eval-arg=15")
     return p
@@ -589,7 +641,7 @@ def main(argv: list[str] | None = None) -> int:
                         report_dir=args.report_dir, resume=args.resume, train=args.train, evaluate=args.eval,
                         seed=args.seed, device=args.device, torch_compile=args.compile, trials=args.trials,
                         eval_seed=args.eval_seed, eval_args=tuple(args.eval_args),
-                        adopt=tuple(parse_adopt(a) for a in args.adopt))
+                        adopt=tuple(parse_adopt(a) for a in args.adopt), extend_from=args.extend_from)
         table_rows(cfg.base, cfg.rows)  # unknown rows fail here
         import torch
 

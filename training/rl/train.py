@@ -48,6 +48,7 @@ from fallrec.training.rl.recipe import (
     check_revision,
     describe_recipes,
     load_recipe,
+    parse_samples,
     recipe_from_dict,
 )
 from fallrec.training.rl.trainer import (
@@ -57,6 +58,13 @@ from fallrec.training.rl.trainer import (
     default_num_threads,
     run_recipe,
 )
+
+NO_BUDGET = "none"
+
+
+def parse_budget(text: str) -> int | str:
+    """--budget-samples: a number of samples (recipe.parse_samples), or 'none' for no budget."""
+    return NO_BUDGET if text.strip().lower() == NO_BUDGET else parse_samples(text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,6 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="with --resume of a recipe run: continue under the recipe file's current version "
                              "(--recipe, default the run's): caps, end rules, the check and phases not yet begun may "
                              "change, what already ran may not; recorded in config.json (recipe_revisions)")
+    parser.add_argument("--budget-samples", type=parse_budget, default=None, metavar="N|none",
+                        help="a recipe run's sample budget (e.g. 16M): it ends before an iteration that would pass "
+                             "it, in whichever phase. With --resume it raises or lifts (none) the budget of a run "
+                             "that has one, e.g. a Table III row continued as a run of its own; recorded in "
+                             "config.json (recipe_revisions)")
     parser.add_argument("--check-every", type=int, default=None, metavar="K",
                         help="a preset or stage run: every K iterations run the mean policy on --check-trials fixed "
                              "unassisted trials (rl/check.py; TensorBoard Check/success); a recipe sets its own "
@@ -172,13 +185,14 @@ def _recipe_run(args: argparse.Namespace) -> Recipe | None:
     if args.resume and config_path.is_file():
         saved = json.loads(config_path.read_text()).get("recipe")
         if saved is None:
-            if args.recipe:
-                raise ValueError(f"{args.out} is a --preset run, not a recipe run: resume it without --recipe")
+            if args.recipe or args.budget_samples is not None:
+                flag = "--recipe" if args.recipe else "--budget-samples"
+                raise ValueError(f"{args.out} is a --preset run, not a recipe run: resume it without {flag}")
             return None
         if args.recipe and Path(args.recipe).stem != saved["name"]:
             raise ValueError(f"{args.out} runs recipe {saved['name']!r}, not {args.recipe!r}")
         recipe = recipe_from_dict(saved, saved["name"])
-        if args.recipe_update:
+        if args.recipe_update or args.budget_samples is not None:
             recipe = _revised_recipe(args, recipe)
         if args.preset is not None and args.preset != recipe.preset:
             raise ValueError(f"{args.out} runs recipe {recipe.name!r} on preset {recipe.preset!r}, not "
@@ -190,6 +204,11 @@ def _recipe_run(args: argparse.Namespace) -> Recipe | None:
         recipe = load_recipe(args.recipe or DEFAULT_RECIPE)
         if args.recipe and args.preset is not None:  # the recipe's phases on another base preset
             recipe = recipe.with_base(preset=args.preset)
+        if args.budget_samples is not None:
+            recipe = recipe.with_budget(None if args.budget_samples == NO_BUDGET else args.budget_samples)
+    elif args.budget_samples is not None:
+        raise ValueError("--budget-samples is a recipe run's sample budget: pass it with --recipe, or with --resume "
+                         "of a recipe run")
     else:
         return None
     check_recipe_start(args.init_from, args.resume)  # here too: a bad start is one line, before torch starts
@@ -205,16 +224,23 @@ def _recipe_run(args: argparse.Namespace) -> Recipe | None:
 
 
 def _revised_recipe(args: argparse.Namespace, saved: Recipe) -> Recipe:
-    """The recipe file's current version for a resumed run, checked against what the run already trained
+    """The recipe a resumed run goes on under: the file's current version (--recipe-update) and/or the run's own
+    with another sample budget (--budget-samples), checked against what the run already trained
     (recipe.check_revision)."""
     latest = Path(args.out) / "checkpoints" / "latest.pt"
     if not latest.is_file():
-        raise ValueError(f"{args.out}: no checkpoint yet; a run that has not trained starts under the current file")
+        raise ValueError(f"{args.out}: no checkpoint yet; a run that has not trained starts anew (without --resume) "
+                         "under the current file and budget")
     data = read_checkpoint(latest, TRAIN_FORMAT)
-    new = load_recipe(args.recipe or saved.name)
-    if saved.rebased or saved.max_samples is not None:  # a run on another base or budget (table3.py's rows)
-        new = new.with_base(preset=saved.preset if saved.rebased else None, max_samples=saved.max_samples)
-    check_revision(saved, new, PhaseProgress.from_state(data["recipe_phase"]), data["iteration"])
+    new = saved
+    if args.recipe_update:
+        new = load_recipe(args.recipe or saved.name)
+        if saved.rebased or saved.max_samples is not None:  # a run on another base or budget (table3.py's rows)
+            new = new.with_base(preset=saved.preset if saved.rebased else None, max_samples=saved.max_samples)
+    if args.budget_samples is not None:
+        new = new.with_budget(None if args.budget_samples == NO_BUDGET else args.budget_samples)
+    check_revision(saved, new, PhaseProgress.from_state(data["recipe_phase"]), data["iteration"],
+                   data["total_samples"])
     return new
 
 

@@ -342,8 +342,8 @@ class Trainer:
                 raise CheckpointError(f"{path}: not a checkpoint of phase {self.phase_index} of recipe "
                                       f"{self.recipe.name!r} (it holds {state})")
             self.phase = PhaseProgress.from_state(state)
-            if self.phase.reopened(self.recipe.phases, self.iteration):
-                self.phase.done = False  # reopened by a revision of the recipe (PhaseProgress.over)
+            # a revision (a higher cap, another rule, a raised budget) may reopen the phase
+            self.phase.resume_under(self.recipe, self.iteration, self.total_samples, self.dist.world_size)
 
     def _start_from(self, path: Path) -> None:
         """Continue another run's checkpoint under this run's settings: the same networks (architecture must
@@ -732,8 +732,8 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, seed: int = 0, device: st
         if state is None:
             raise CheckpointError(f"{latest}: not a checkpoint of a recipe run")
         done = PhaseProgress.from_state(state)
-        if done.reopened(recipe.phases, data["iteration"]):
-            done.done = False  # a revision raised the cap or changed the rule the phase ended on: it goes on
+        done.resume_under(recipe, data["iteration"], data["total_samples"],  # a revision may reopen it
+                         distributed.world_size if distributed is not None else 1)
         if done.budget_spent:
             if not (out / "policy.pt").is_file():  # killed between the last checkpoint and the export
                 export_checkpoint(latest, out)
