@@ -115,7 +115,7 @@ def test_the_table3_campaign_trains_resumes_evaluates_and_reports(tmp_path):
     cfg = table3.Table3Cfg(budget_samples=BUDGET, recipe=str(TINY), rows=("ours", "ours-seed1", "host"),
                            out=tmp_path / "runs",
                            report_dir=tmp_path / "report", torch_compile=False, trials=2,
-                           eval_args=("--postures", "supine,prone", "--episode-s", "1", "--batch-size", "2"))
+                           postures="supine,prone", eval_args=("--episode-s", "1", "--batch-size", "2"))
     quiet = Console(quiet=True)
     table3.run(table3.Table3Cfg(**{**vars(cfg), "evaluate": False, "rows": ("ours",)}), fake_env_factory, quiet,
                progress=False)
@@ -143,6 +143,7 @@ def test_the_table3_campaign_trains_resumes_evaluates_and_reports(tmp_path):
     assert [c["source"] for c in doc["eval"]["checkpoints"]] == [rows[n]["policy"] for n in ("ours", "ours-seed1",
                                                                                               "host")]
     md = (tmp_path / "report" / f"table3_{BUDGET}.md").read_text()
+    assert "starts supine,prone" in md and doc["eval"]["config"]["postures"] == ["supine", "prone"]
     assert "not trained: not started" in md and "McNemar p" in md and md.count("## fallrec-eval") == 1
     assert set(table3.PAPER_SUCCESS) == set(table3.ROWS)  # every row faces the paper's figure
     ours_line = next(x for x in md.splitlines() if x.startswith("| ours ("))

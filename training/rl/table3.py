@@ -107,6 +107,7 @@ class Table3Cfg:
     torch_compile: bool = False  # fallrec-train's default (docs/training.md, Compile)
     trials: int = 4000
     eval_seed: int = 0
+    postures: str = "supine,prone,left,right"  # the starts evaluated: the paper's four, as the shipped flat.md
     eval_args: tuple[str, ...] = ()   # more fallrec-eval flags, e.g. ("--slope-deg", "15")
     adopt: tuple[tuple[str, Path], ...] = ()  # (row, finished run directory): adopt_row instead of training it
     extend_from: int | None = None  # a smaller budget whose rows' runs this budget's rows carry on (extend_row)
@@ -400,7 +401,7 @@ def run_fallrec_eval(cfg: Table3Cfg, policies: list[Path], work: Path) -> dict:
     outputs = {flag: work / f"eval.{ext}" for flag, ext in (("--json", "json"), ("--report", "md"),
                                                               ("--figure", "html"))}
     cmd = [sys.executable, "-m", "fallrec.training.eval.evaluate", "--checkpoint", *map(str, policies),
-           "--trials", str(cfg.trials), "--seed", str(cfg.eval_seed), *cfg.eval_args]
+           "--trials", str(cfg.trials), "--seed", str(cfg.eval_seed), "--postures", cfg.postures, *cfg.eval_args]
     for flag, path in outputs.items():
         cmd += [flag, str(path)]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
@@ -454,7 +455,8 @@ def summary_markdown(doc: dict) -> str:
     lines = [f"# Table III at {doc['budget_samples']:,} samples per row", "",
              f"Recipe `{doc['recipe']}` on each row's preset (base `{doc['base']}`), one run per row in "
              f"`{doc['runs']}`, each ended before an iteration that would pass the budget; the trained rows "
-             f"evaluated together by fallrec-eval on the same {doc['trials']} trials (seed {doc['eval_seed']}). "
+             f"evaluated together by fallrec-eval on the same {doc['trials']} trials (seed {doc['eval_seed']}, "
+             f"starts {doc.get('postures', 'fallrec-eval default')}). "
              "vs ours: the row's success minus ours on the same trials, ± its standard error over trials; p: "
              "McNemar's exact test on the trials only one of the two succeeded in. Paper: the matching row of the "
              "paper's Table III (its full training, 4000 trials; its MLP's size is not given). fallrec-eval's "
@@ -580,7 +582,7 @@ def run(cfg: Table3Cfg, env_factory: Callable = default_env_factory, console: Co
     ours = rows[0]["policy"] if rows[0]["row"] == "ours" else None
     attach_eval(rows, report, ours)
     doc = {"schema": SCHEMA, "budget_samples": cfg.budget_samples, "recipe": cfg.recipe, "base": cfg.base,
-           "runs": str(cfg.budget_dir), "trials": cfg.trials, "eval_seed": cfg.eval_seed,
+           "runs": str(cfg.budget_dir), "trials": cfg.trials, "eval_seed": cfg.eval_seed, "postures": cfg.postures,
            "eval_args": list(cfg.eval_args), "rows": rows, "eval": report}
     path = write_report(cfg, doc, work)
     console.print(f"table3: report {path} (.json, .html)")
@@ -616,6 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
                    help="torch.compile updates (off by default, as fallrec-train)")
     p.add_argument("--trials", type=int, default=4000, help="fallrec-eval trials per row")
+    p.add_argument("--postures", default=Table3Cfg.postures, help="fallrec-eval's start postures for every row")
     p.add_argument("--eval-seed", type=int, default=0, help="fallrec-eval seed (the same trials for every row)")
     p.add_argument("--adopt", action="append", default=[], metavar="ROW=DIR",
                    help="take a finished run of the campaign's recipe with the row's preset and seed (e.g. "
@@ -640,7 +643,7 @@ def main(argv: list[str] | None = None) -> int:
                         rows=tuple(r.strip() for r in args.rows.split(",") if r.strip()), out=args.out,
                         report_dir=args.report_dir, resume=args.resume, train=args.train, evaluate=args.eval,
                         seed=args.seed, device=args.device, torch_compile=args.compile, trials=args.trials,
-                        eval_seed=args.eval_seed, eval_args=tuple(args.eval_args),
+                        eval_seed=args.eval_seed, postures=args.postures, eval_args=tuple(args.eval_args),
                         adopt=tuple(parse_adopt(a) for a in args.adopt), extend_from=args.extend_from)
         table_rows(cfg.base, cfg.rows)  # unknown rows fail here
         import torch
