@@ -30,6 +30,9 @@ def test_reports_on_the_same_trials_pair_trial_by_trial(tmp_path):
     text = compare.markdown(entries, pairs)
     assert "| 62.50 | 50.0 | 25.0 |" in text and f"{expected['difference']:+.2f} ± " in text
     assert compare.main([a, b]) == 0
+    campaign = tmp_path / "table3.json"  # a Table III report holds its fallrec-eval report under "eval"
+    campaign.write_text(json.dumps({"schema": "fallrec-table3/1", "rows": [], "eval": json.loads(open(b).read())}))
+    assert compare.compare([a, f"{campaign}:1"])[1][1] == expected
 
 
 def test_other_trials_a_missing_file_or_a_bad_index_are_refused(tmp_path, capsys):

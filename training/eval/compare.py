@@ -5,7 +5,9 @@ Two evaluations of different checkpoints on the same trials (same seed, count, p
 (`trial_outcomes`, S / N / F / U). This pairs the first checkpoint of every report with the first one of the
 reference (`eval/metrics.py` `paired_success`: difference ± its standard error over trials, McNemar's exact p)
 and lists each one's success overall and by start posture. Reports whose trials differ are refused, naming the
-settings that differ. A report with several checkpoints: `PATH.json:K` takes its K-th (from 0).
+settings that differ. A report with several checkpoints: `PATH.json:K` takes its K-th (from 0). A Table III
+campaign report (`assets/policy/eval/table3_<budget>.json`) holds its fallrec-eval report under `eval`; K then
+counts its trained rows in table order.
 
     fallrec-compare runs/a/eval/selection-400-seed11-it1300.json runs/b/eval/selection-400-seed11-it1300.json
 """
@@ -47,6 +49,8 @@ def load_entry(spec: str) -> Entry:
         path, index = head, int(tail)
     try:
         report = json.loads(Path(path).read_text())
+        if "config" not in report and isinstance(report.get("eval"), dict):  # a Table III campaign's report
+            report = report["eval"]
         config, checkpoint = report["config"], report["checkpoints"][index]
     except FileNotFoundError:
         raise EvalError(f"{spec}: no such file") from None
