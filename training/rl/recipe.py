@@ -427,8 +427,7 @@ def check_revision(old: Recipe, new: Recipe, progress: PhaseProgress, iteration:
         if getattr(new, name) != getattr(old, name):
             raise RecipeError(f"{where}: `{name}` changed ({getattr(old, name)!r} -> {getattr(new, name)!r}); "
                               "the run was trained under the old one")
-    if old.max_samples is not None and new.max_samples is not None and new.max_samples < old.max_samples \
-            or old.max_samples is None and new.max_samples is not None:
+    if new.max_samples is not None and (old.max_samples is None or new.max_samples < old.max_samples):
         raise RecipeError(f"{where}: the sample budget may be raised or lifted, not lowered ({old.max_samples} -> "
                           f"{new.max_samples})")
     if len(new.phases) <= current:

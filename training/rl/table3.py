@@ -315,10 +315,6 @@ def share_recording(cfg: Table3Cfg, recipe: Recipe, run: Path, console: Console)
     os.replace(tmp, target)
 
 
-def first_iteration_samples(recipe: Recipe) -> int:
-    return recipe.phase_envs(0) * recipe.phase_preset(0).algo.num_steps_per_env
-
-
 def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console, progress: bool) -> bool:
     """Train one row (or go on with it); True once it is finished. A failure is recorded, not raised."""
     run = cfg.run_dir(row)
@@ -555,15 +551,14 @@ def run(cfg: Table3Cfg, env_factory: Callable = default_env_factory, console: Co
         if started and not cfg.resume:
             raise FileExistsError(f"{cfg.budget_dir} already holds rows {started}: pass --resume")
         if cfg.extend_from is not None:
-            for row in selected:
-                if not _read_json(cfg.row_dir(row) / STATUS_FILE).get("adopted_from") and extend_row(
-                        cfg, row, cfg.extend_from) is not None:
+            for row in selected:  # extend_row leaves a row alone that has a run here, or adopted one
+                if extend_row(cfg, row, cfg.extend_from) is not None:
                     console.print(f"table3: {row.name} carries on its run at {cfg.extend_from} samples "
                                   f"({cfg.row_dir(row)})")
         for row in selected:
             if _read_json(cfg.row_dir(row) / STATUS_FILE).get("adopted_from"):
                 continue
-            need = first_iteration_samples(row_recipe(cfg, row))
+            need = row_recipe(cfg, row).iteration_samples(0)
             if cfg.budget_samples < need:
                 raise ValueError(f"--budget-samples {cfg.budget_samples} is less than one iteration of row "
                                  f"{row.name} ({need} samples)")

@@ -67,6 +67,11 @@ def parse_budget(text: str) -> int | str:
     return NO_BUDGET if text.strip().lower() == NO_BUDGET else parse_samples(text)
 
 
+def _budget(args: argparse.Namespace) -> int | None:
+    """The sample budget --budget-samples asks for (None: none); only when the flag was given."""
+    return None if args.budget_samples == NO_BUDGET else args.budget_samples
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fallrec-train",
@@ -205,7 +210,7 @@ def _recipe_run(args: argparse.Namespace) -> Recipe | None:
         if args.recipe and args.preset is not None:  # the recipe's phases on another base preset
             recipe = recipe.with_base(preset=args.preset)
         if args.budget_samples is not None:
-            recipe = recipe.with_budget(None if args.budget_samples == NO_BUDGET else args.budget_samples)
+            recipe = recipe.with_budget(_budget(args))
     elif args.budget_samples is not None:
         raise ValueError("--budget-samples is a recipe run's sample budget: pass it with --recipe, or with --resume "
                          "of a recipe run")
@@ -238,7 +243,7 @@ def _revised_recipe(args: argparse.Namespace, saved: Recipe) -> Recipe:
         if saved.rebased or saved.max_samples is not None:  # a run on another base or budget (table3.py's rows)
             new = new.with_base(preset=saved.preset if saved.rebased else None, max_samples=saved.max_samples)
     if args.budget_samples is not None:
-        new = new.with_budget(None if args.budget_samples == NO_BUDGET else args.budget_samples)
+        new = new.with_budget(_budget(args))
     check_revision(saved, new, PhaseProgress.from_state(data["recipe_phase"]), data["iteration"],
                    data["total_samples"])
     return new
