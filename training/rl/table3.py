@@ -120,9 +120,13 @@ class Table3Cfg:
         """Where the campaign keeps a row: its table3_row.json, and its run unless the row adopted one."""
         return self.budget_dir / row.name
 
-    def run_dir(self, row: Row) -> Path:
-        """The row's recipe run: its own directory, or the run it adopted (adopt_row)."""
-        adopted = _read_json(self.row_dir(row) / STATUS_FILE).get("adopted_from")
+    def status(self, row: Row) -> dict:
+        """The row's table3_row.json ({} before the row starts)."""
+        return _read_json(self.row_dir(row) / STATUS_FILE)
+
+    def run_dir(self, row: Row, status: dict | None = None) -> Path:
+        """The row's recipe run: its own directory, or the run it adopted (adopt_row); `status` if already read."""
+        adopted = (self.status(row) if status is None else status).get("adopted_from")
         return Path(adopted) if adopted else self.row_dir(row)
 
 
@@ -151,17 +155,19 @@ def row_recipe(cfg: Table3Cfg, row: Row) -> Recipe:
     """The recipe a row trains with: a started run's own (its config.json), checked against the row; else the
     campaign's (campaign_row_recipe). A run extended from a smaller budget (extend_row) goes on with its budget
     raised to this one."""
-    saved = _read_json(cfg.run_dir(row) / "config.json").get("recipe")
+    status = cfg.status(row)
+    run = cfg.run_dir(row, status)
+    saved = _read_json(run / "config.json").get("recipe")
     if saved is None:
         return campaign_row_recipe(cfg, row)
     recipe = recipe_from_dict(saved, saved["name"])
-    if cfg.run_dir(row) != cfg.row_dir(row):  # an adopted run: its recipe was checked by adopt_row
+    if run != cfg.row_dir(row):  # an adopted run: its recipe was checked by adopt_row
         return recipe
-    extended = _read_json(cfg.row_dir(row) / STATUS_FILE).get("extended_from")
+    extended = status.get("extended_from")
     if extended and recipe.max_samples is not None and recipe.max_samples < cfg.budget_samples:
         recipe = recipe.with_budget(cfg.budget_samples)  # recorded under the run's recipe_revisions
     if (recipe.preset, recipe.max_samples) != (row.preset, cfg.budget_samples):
-        raise ValueError(f"{cfg.run_dir(row)} trains {recipe.preset} to {recipe.max_samples} samples, not "
+        raise ValueError(f"{run} trains {recipe.preset} to {recipe.max_samples} samples, not "
                          f"{row.preset} to {cfg.budget_samples}")
     return recipe
 
@@ -317,8 +323,8 @@ def share_recording(cfg: Table3Cfg, recipe: Recipe, run: Path, console: Console)
 
 def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console, progress: bool) -> bool:
     """Train one row (or go on with it); True once it is finished. A failure is recorded, not raised."""
-    run = cfg.run_dir(row)
-    status = _read_json(cfg.row_dir(row) / STATUS_FILE)
+    status = cfg.status(row)
+    run = cfg.run_dir(row, status)
     if status.get("state") == "finished" and (run / "policy.pt").is_file():
         adopted = " (adopted)" if status.get("adopted_from") else ""
         console.print(f"table3: {row.name} is trained ({run}{adopted})")
@@ -328,7 +334,7 @@ def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console,
     status.update(row=row.name, preset=row.preset, recipe=recipe.name, budget_samples=cfg.budget_samples,
                   state="running", error=None, warm_start=_warm_start_note(cfg, recipe))
     sessions = status.setdefault("sessions", [])
-    _write_json(run / STATUS_FILE, status)
+    _write_json(cfg.row_dir(row) / STATUS_FILE, status)
     console.print(f"[bold]table3[/bold]: {row.name} ({row.preset}), recipe {recipe.name}, budget "
                   f"{cfg.budget_samples} samples, out {run}")
     start, cpu_start = time.perf_counter(), time.process_time()
@@ -346,7 +352,7 @@ def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console,
         console.print(f"[red]table3: {row.name} failed:[/red] {status['error']}")
     finally:
         sessions.append({"wall_s": time.perf_counter() - start, "cpu_s": time.process_time() - cpu_start})
-        _write_json(run / STATUS_FILE, status)
+        _write_json(cfg.row_dir(row) / STATUS_FILE, status)
     return status["state"] == "finished"
 
 
@@ -362,8 +368,8 @@ def _warm_start_note(cfg: Table3Cfg, recipe: Recipe) -> str | None:
 
 def row_facts(cfg: Table3Cfg, row: Row, selected: bool) -> dict:
     """What the report says about a row's training: samples, iterations, time, actor size, or why it is missing."""
-    run = cfg.run_dir(row)
-    status = _read_json(cfg.row_dir(row) / STATUS_FILE)
+    status = cfg.status(row)
+    run = cfg.run_dir(row, status)
     latest = run / "checkpoints" / "latest.pt"
     ckpt = read_checkpoint(latest, TRAIN_FORMAT) if latest.is_file() else {}
     facts = {"row": row.name, "preset": row.preset, "section": row.section, "description": row.description,
@@ -556,7 +562,7 @@ def run(cfg: Table3Cfg, env_factory: Callable = default_env_factory, console: Co
                     console.print(f"table3: {row.name} carries on its run at {cfg.extend_from} samples "
                                   f"({cfg.row_dir(row)})")
         for row in selected:
-            if _read_json(cfg.row_dir(row) / STATUS_FILE).get("adopted_from"):
+            if cfg.status(row).get("adopted_from"):
                 continue
             need = row_recipe(cfg, row).iteration_samples(0)
             if cfg.budget_samples < need:
