@@ -364,6 +364,8 @@ def test_init_from_and_stage_reject_bad_input(tmp_path):
         resolve_run_args(build_parser().parse_args(["--stage", "polish", *out]))
     with pytest.raises(ValueError, match="unknown stage 'bogus'; valid stages: polish"):
         resolve_run_args(build_parser().parse_args(["--init-from", ckpt, "--stage", "bogus", *out]))
+    with pytest.raises(ValueError, match="unknown stage 'bogus'"):
+        resolve_run_args(build_parser().parse_args(["--init-from", ckpt, "--stage", "polish,bogus", *out]))
     with pytest.raises(ValueError, match="only --resume"):
         resolve_run_args(build_parser().parse_args(["--init-from", ckpt, "--resume", *out]))
     with pytest.raises(CheckpointError, match="no such checkpoint"):
@@ -622,11 +624,19 @@ def test_torchrun_cli_on_the_real_env(tmp_path):
     assert load_policy(out / "policy.pt").metadata["preset"] == "cpu"
 
 
-def test_stages_stack_on_a_staged_parent():
+def test_stages_stack_on_a_staged_parent(tmp_path):
     from fallrec.training.rl.presets import staged_preset
 
     preset = staged_preset(staged_preset(get_preset("cpu"), "polish"), "stuck-replay")
     assert preset.name == "cpu+polish+stuck-replay"
+    # --stage A,B applies them in that order, as a recipe phase does
+    Trainer(tiny_preset(), tmp_path / "p", 8, 0, env_factory=fake_env_factory, export_on_finish=False).learn(1)
+    args = build_parser().parse_args(["--init-from", str(tmp_path / "p" / "checkpoints" / "latest.pt"),
+                                      "--stage", "polish,quiet", "--out", str(tmp_path / "c")])
+    stacked = resolve_run_args(args)[0]
+    assert stacked.name.endswith("+polish+quiet")
+    assert stacked.algo.entropy_coef == STAGES["polish"][1]["algo.entropy_coef"]
+    assert tuple(stacked.policy.std_range) == tuple(STAGES["quiet"][1]["policy.std_range"])
     env_cfg = env_cfg_from_overrides(preset.env_overrides)
     assert env_cfg.stuck_replay.fraction == 0.5 and env_cfg.termination.fall_penalty == 10.0
     assert preset.algo.entropy_coef == STAGES["polish"][1]["algo.entropy_coef"]

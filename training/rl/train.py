@@ -105,7 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="write the parameter mean of these training checkpoints of one run (weight "
                              "averaging) to --out FILE.pt, then exit")
     parser.add_argument("--stage", default=None,
-                        help="with --init-from: the settings to continue under (listed below), e.g. polish")
+                        help="with --init-from: the settings to continue under (listed below), e.g. polish; "
+                             "several comma-separated apply in order, as a recipe phase's stages "
+                             "(polish,stuck-replay,quiet)")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="learner device (env stays on CPU)")
     parser.add_argument("--save-interval", type=int, default=None, help="checkpoint every K iterations")
     parser.add_argument("--threads", type=int, default=None,
@@ -156,8 +158,8 @@ def resolve_run_args(args: argparse.Namespace) -> tuple[Preset, int, int]:
         parent = read_checkpoint(args.init_from, TRAIN_FORMAT).get("run", {})
         recorded = saved_preset(parent, args.init_from)
         preset = get_preset(args.preset) if args.preset else recorded
-        if args.stage is not None:
-            preset = staged_preset(preset, args.stage)
+        for stage in args.stage.split(",") if args.stage is not None else ():
+            preset = staged_preset(preset, stage.strip())
         num_envs = args.num_envs or parent.get("num_envs")
         seed = args.seed if args.seed is not None else parent.get("seed", 0)
     elif not args.resume:
