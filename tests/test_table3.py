@@ -15,7 +15,8 @@ from test_recipe import TINY, crash_at_step, probe_env, progress_lines
 
 from fallrec.training.rl import table3
 from fallrec.training.rl.policy_io import load_policy, read_checkpoint
-from fallrec.training.rl.recipe import CLONE_START_FIELDS, RecipeError, load_recipe, parse_samples
+from fallrec.training.rl.presets import as_json
+from fallrec.training.rl.recipe import CLONE_START_FIELDS, DEFAULT_RECIPE, RecipeError, load_recipe, parse_samples
 from fallrec.training.rl.train import _recipe_run, build_parser
 from fallrec.training.rl.trainer import run_recipe
 
@@ -294,9 +295,9 @@ def test_a_finished_run_of_the_same_recipe_is_adopted_as_a_row_and_others_are_re
 
 
 def test_a_campaign_keeps_one_recipe(tmp_path):
-    """campaign.json records the recipe, base and seed at the first start; a later call with another recipe (say the
-    default changed meanwhile) is refused before any row trains, and so is a campaign from before campaign.json
-    whose started row ran another recipe."""
+    """campaign.json records the recipe, base and seed at the first start; a later call naming another recipe is
+    refused before any row trains, one naming none goes on with the recorded recipe (whatever the default is by
+    then), and a campaign from before campaign.json whose started row ran another recipe is refused."""
     cfg = table3.Table3Cfg(budget_samples=BUDGET, recipe=str(TINY), rows=("ours",), out=tmp_path / "runs",
                            report_dir=tmp_path / "report", evaluate=False)
     table3.run(cfg, fake_env_factory, Console(quiet=True), progress=False)
@@ -310,6 +311,11 @@ def test_a_campaign_keeps_one_recipe(tmp_path):
             table3.run(table3.Table3Cfg(**{**vars(cfg), "resume": True, "rows": ("host",), **changes}),
                        fake_env_factory, Console(quiet=True), progress=False)
     assert not (tmp_path / "runs" / str(BUDGET) / "host").exists()
+    unnamed = table3.Table3Cfg(**{**vars(cfg), "resume": True, "recipe": None})
+    assert as_json(table3.campaign_recipe(unnamed).to_dict()) == campaign["recipe"]
+    table3.check_campaign(unnamed, table3.table_rows("cpu"))  # no refusal: the campaign's own recipe
+    fresh = table3.Table3Cfg(**{**vars(unnamed), "budget_samples": BUDGET + 1})
+    assert table3.campaign_recipe(fresh).name == DEFAULT_RECIPE  # a new campaign: the default
     (tmp_path / "runs" / str(BUDGET) / table3.CAMPAIGN_FILE).unlink()  # as a campaign started before the file
     with pytest.raises(ValueError, match="row ours ran another recipe than 'other'"):
         table3.run(table3.Table3Cfg(**{**vars(cfg), "resume": True, "recipe": str(other)}), fake_env_factory,

@@ -64,6 +64,7 @@ PAPER_SUCCESS = {"ours": (99.62, 0.31), "ours-seed1": (99.62, 0.31),
                  "no-phi": (98.37, 0.55), "no-adaptive": (98.76, 0.58)}
 SCHEMA = "fallrec-table3/1"
 STATUS_FILE = "table3_row.json"
+CAMPAIGN_FILE = "campaign.json"  # <budget>/campaign.json: the recipe, base and seed of every row (check_campaign)
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,7 @@ def table_rows(base: str, names: tuple[str, ...] = ROWS) -> list[Row]:
 @dataclass
 class Table3Cfg:
     budget_samples: int
-    recipe: str = DEFAULT_RECIPE
+    recipe: str | None = None  # None: the campaign's own (campaign.json), or DEFAULT_RECIPE for a new campaign
     base: str = "cpu"
     rows: tuple[str, ...] = ROWS
     out: Path = Path("runs/table3")
@@ -143,9 +144,19 @@ def _write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+def campaign_recipe(cfg: Table3Cfg) -> Recipe:
+    """The recipe every row runs: cfg.recipe's file; when none is named, the one the campaign recorded at its
+    first start (campaign.json), so that a campaign goes on as it began after the default recipe changed."""
+    if cfg.recipe is None:
+        saved = _read_json(cfg.budget_dir / CAMPAIGN_FILE).get("recipe")
+        if saved is not None:
+            return recipe_from_dict(saved, saved["name"])
+    return load_recipe(cfg.recipe or DEFAULT_RECIPE)
+
+
 def campaign_row_recipe(cfg: Table3Cfg, row: Row) -> Recipe:
     """The campaign's recipe on the row's preset with the budget: what a row starts with."""
-    recipe = load_recipe(cfg.recipe).with_base(preset=row.preset, max_samples=cfg.budget_samples)
+    recipe = campaign_recipe(cfg).with_base(preset=row.preset, max_samples=cfg.budget_samples)
     if recipe.warm_start is not None and warm_start_refusal(recipe) is not None:
         recipe = recipe.from_fresh_networks()  # HoST: its own method, from fresh networks
     return recipe
@@ -358,7 +369,7 @@ def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console,
 
 def _warm_start_note(cfg: Table3Cfg, recipe: Recipe) -> str | None:
     """What a row started from, when the campaign's recipe clones the planner (None when it does not)."""
-    campaign = load_recipe(cfg.recipe)
+    campaign = campaign_recipe(cfg)
     if campaign.warm_start is None:
         return None
     if recipe.warm_start is not None:
@@ -511,15 +522,13 @@ def write_report(cfg: Table3Cfg, doc: dict, work: Path | None) -> Path:
 # -------------------------------------------------------------------------------------------------------- run
 
 
-CAMPAIGN_FILE = "campaign.json"
-
-
 def check_campaign(cfg: Table3Cfg, rows: list[Row]) -> None:
     """One campaign, one recipe: <budget>/campaign.json records the recipe (and base) its rows run, written at its
-    first start; a later call with another recipe (e.g. after the default recipe changed) is refused before any
-    row trains, as is one whose started rows already ran another (a campaign from before campaign.json)."""
+    first start; a later call naming another recipe is refused before any row trains (one naming none goes on
+    with the recorded one, campaign_recipe), as is one whose started rows already ran another (a campaign from
+    before campaign.json)."""
     path = cfg.budget_dir / CAMPAIGN_FILE
-    recipe = load_recipe(cfg.recipe)
+    recipe = campaign_recipe(cfg)
     mine = {"recipe": recipe.to_dict(), "base": cfg.base, "seed": cfg.seed}
     fix = "pass the campaign's --recipe, --base and --seed, or another --out / --budget-samples"
     if path.is_file():
@@ -582,7 +591,8 @@ def run(cfg: Table3Cfg, env_factory: Callable = default_env_factory, console: Co
         report = run_fallrec_eval(cfg, [Path(p) for p in trained], work)
     ours = rows[0]["policy"] if rows[0]["row"] == "ours" else None
     attach_eval(rows, report, ours)
-    doc = {"schema": SCHEMA, "budget_samples": cfg.budget_samples, "recipe": cfg.recipe, "base": cfg.base,
+    doc = {"schema": SCHEMA, "budget_samples": cfg.budget_samples, "recipe": campaign_recipe(cfg).name,
+           "base": cfg.base,
            "runs": str(cfg.budget_dir), "trials": cfg.trials, "eval_seed": cfg.eval_seed, "postures": cfg.postures,
            "eval_args": list(cfg.eval_args), "rows": rows, "eval": report}
     path = write_report(cfg, doc, work)
@@ -605,7 +615,10 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--budget-samples", type=parse_samples, required=True,
                    help="samples every row trains for, e.g. 50M (the recipe's phases are cut there)")
-    p.add_argument("--recipe", default=DEFAULT_RECIPE, help="the recipe every row runs (a name or a .toml path)")
+    p.add_argument("--recipe", default=None,
+                   help="the recipe every row runs (a name or a .toml path); default: the one the campaign "
+                        f"recorded at its first start (<out>/<budget>/{CAMPAIGN_FILE}), for a new one "
+                        f"{DEFAULT_RECIPE!r}")
     p.add_argument("--base", default="cpu", choices=sorted(BASES), help="base preset of every row")
     p.add_argument("--rows", default=",".join(ROWS), help="comma-separated rows to train (all are reported)")
     p.add_argument("--out", type=Path, default=Path("runs/table3"), help="runs go to OUT/<budget>/<row>/")
