@@ -629,6 +629,9 @@ def test_stages_stack_on_a_staged_parent(tmp_path):
 
     preset = staged_preset(staged_preset(get_preset("cpu"), "polish"), "stuck-replay")
     assert preset.name == "cpu+polish+stuck-replay"
+    env_cfg = env_cfg_from_overrides(preset.env_overrides)
+    assert env_cfg.stuck_replay.fraction == 0.5 and env_cfg.termination.fall_penalty == 10.0
+    assert preset.algo.entropy_coef == STAGES["polish"][1]["algo.entropy_coef"]
     # --stage A,B applies them in that order, as a recipe phase does
     Trainer(tiny_preset(), tmp_path / "p", 8, 0, env_factory=fake_env_factory, export_on_finish=False).learn(1)
     args = build_parser().parse_args(["--init-from", str(tmp_path / "p" / "checkpoints" / "latest.pt"),
@@ -637,9 +640,6 @@ def test_stages_stack_on_a_staged_parent(tmp_path):
     assert stacked.name.endswith("+polish+quiet")
     assert stacked.algo.entropy_coef == STAGES["polish"][1]["algo.entropy_coef"]
     assert tuple(stacked.policy.std_range) == tuple(STAGES["quiet"][1]["policy.std_range"])
-    env_cfg = env_cfg_from_overrides(preset.env_overrides)
-    assert env_cfg.stuck_replay.fraction == 0.5 and env_cfg.termination.fall_penalty == 10.0
-    assert preset.algo.entropy_coef == STAGES["polish"][1]["algo.entropy_coef"]
 
 
 @pytest.mark.parametrize("stage", sorted(STAGES))
