@@ -101,7 +101,7 @@ def test_scratch_recipe_phases_carry_the_lineage_settings():
     assert first.algo.l2c2_fraction == 0.25 and not first.algo.overlap_collection
     assert last.algo.schedule == "fixed" and last.policy.std_range == (0.05, 0.4)
     assert last.env_overrides["termination.fall_penalty"] == 10.0 and recipe.phase_envs(len(names) - 1) == 2048
-    # replay: 2048 robots, overlapped (as much per sample as 1024 sequential, ~20 % less compute: docs/training.md)
+    # replay: 2048 robots, overlapped (as much per sample as 1024 sequential, ~15–20 % less compute: docs/training.md)
     replay = recipe.phase_preset(2)
     assert recipe.phase_envs(2) == 2048 and replay.algo.overlap_collection
     assert replay.env_overrides["stuck_replay.fraction"] == 0.5
