@@ -125,6 +125,9 @@ class Table3Cfg:
         """The row's table3_row.json ({} before the row starts)."""
         return _read_json(self.row_dir(row) / STATUS_FILE)
 
+    def write_status(self, row: Row, status: dict) -> None:
+        _write_json(self.row_dir(row) / STATUS_FILE, status)
+
     def run_dir(self, row: Row, status: dict | None = None) -> Path:
         """The row's recipe run: its own directory, or the run it adopted (adopt_row); `status` if already read."""
         adopted = (self.status(row) if status is None else status).get("adopted_from")
@@ -207,7 +210,7 @@ def adopt_row(cfg: Table3Cfg, row: Row, run: Path) -> dict:
     (_logged_compute; the warm start's recording and fitting are not in it, ~7 min for `bc`). Refused with a
     ValueError otherwise; adopting the same run again is a no-op."""
     home, run = cfg.row_dir(row), Path(run)
-    status = _read_json(home / STATUS_FILE)
+    status = cfg.status(row)
     if status.get("adopted_from") == str(run):
         return status
     if status or (home / "config.json").is_file():
@@ -238,7 +241,7 @@ def adopt_row(cfg: Table3Cfg, row: Row, run: Path) -> dict:
               "iterations": final["iteration"], "recipe_revisions": len(config.get("recipe_revisions", [])),
               "sessions": [_logged_compute(run, final)]}
     home.mkdir(parents=True, exist_ok=True)
-    _write_json(home / STATUS_FILE, status)
+    cfg.write_status(row, status)
     return status
 
 
@@ -251,7 +254,7 @@ def extend_row(cfg: Table3Cfg, row: Row, source_budget: int) -> dict | None:
     row's training time counts from iteration 0. None when the row already has a run at this budget (extended or
     its own) or adopted one; a ValueError names what is missing or different."""
     home = cfg.row_dir(row)
-    if _read_json(home / STATUS_FILE) or (home / "config.json").is_file():
+    if cfg.status(row) or (home / "config.json").is_file():
         return None
     if source_budget >= cfg.budget_samples:
         raise ValueError(f"--extend-from {source_budget}: not a smaller budget than {cfg.budget_samples}")
@@ -279,13 +282,13 @@ def extend_row(cfg: Table3Cfg, row: Row, source_budget: int) -> dict | None:
     for folder in ("warm_start", "tb"):
         if (src / folder).is_dir():
             shutil.copytree(src / folder, home / folder, dirs_exist_ok=True)
-    status = _read_json(src / STATUS_FILE)
+    source = source_cfg.status(row)
     status = {"row": row.name, "preset": row.preset, "recipe": config["recipe"]["name"],
               "budget_samples": cfg.budget_samples, "state": "extended", "error": None,
-              "warm_start": status.get("warm_start"), "extended_from": str(src),
+              "warm_start": source.get("warm_start"), "extended_from": str(src),
               "sessions": [{**s, "note": f"at budget {source_budget}" + (f": {s['note']}" if s.get("note") else "")}
-                           for s in status.get("sessions", [])]}
-    _write_json(home / STATUS_FILE, status)
+                           for s in source.get("sessions", [])]}
+    cfg.write_status(row, status)
     return status
 
 
@@ -345,7 +348,7 @@ def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console,
     status.update(row=row.name, preset=row.preset, recipe=recipe.name, budget_samples=cfg.budget_samples,
                   state="running", error=None, warm_start=_warm_start_note(cfg, recipe))
     sessions = status.setdefault("sessions", [])
-    _write_json(cfg.row_dir(row) / STATUS_FILE, status)
+    cfg.write_status(row, status)
     console.print(f"[bold]table3[/bold]: {row.name} ({row.preset}), recipe {recipe.name}, budget "
                   f"{cfg.budget_samples} samples, out {run}")
     start, cpu_start = time.perf_counter(), time.process_time()
@@ -363,7 +366,7 @@ def train_row(cfg: Table3Cfg, row: Row, env_factory: Callable, console: Console,
         console.print(f"[red]table3: {row.name} failed:[/red] {status['error']}")
     finally:
         sessions.append({"wall_s": time.perf_counter() - start, "cpu_s": time.process_time() - cpu_start})
-        _write_json(cfg.row_dir(row) / STATUS_FILE, status)
+        cfg.write_status(row, status)
     return status["state"] == "finished"
 
 
